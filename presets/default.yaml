@@ -1,0 +1,24 @@
+# CPU laptop preset: the whole study pipeline in about 1 to 2 hours on 2 cores.
+sim:
+  image_size: 64
+data:
+  scale: 0.05
+  test_seen: 1418
+  test_unseen_map: 958
+  test_unseen_object: 629
+eval:
+  seeds: [1, 42, 12345]
+  num_envs: 16
+ppo:
+  rollout_epochs: 12
+  global_batch: 256
+  minibatch: 64
+  num_envs: 16
+  policy_lr: 2.0e-4
+  value_lr: 5.0e-4
+  warmup_steps: 2
+replay:
+  seed_episodes: 48
+curriculum:
+  quota: 5
+  rare_threshold: 5

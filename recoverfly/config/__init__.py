@@ -1,0 +1,226 @@
+"""The resolved configuration: presets (YAML), dotted `--set` overrides, strict validation.
+
+Every section is a strict pydantic model, so a typo is an error that names the key and the
+nearest allowed one, never a silently ignored setting.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import Field, ValidationError
+
+from recoverfly.config.base import Section
+from recoverfly.config.data import DataConfig, EvalConfig
+from recoverfly.config.policy import BCConfig, PolicyConfig
+from recoverfly.config.rl import CurriculumConfig, KLConfig, PPOConfig, ReplayConfig
+from recoverfly.config.sim import EventsConfig, PromptConfig, RewardConfig, SimConfig
+from recoverfly.errors import ConfigError
+
+PRESETS_DIR = Path(__file__).resolve().parents[2] / "presets"
+DEFAULT_PRESET = "default"
+
+
+class RunConfig(Section):
+    """Where a run lives and what fixes its randomness."""
+
+    dir: str | None = Field(None, description="run directory; default runs/<preset>")
+    seed: int = 0
+    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1, ...")
+    threads: int | None = Field(None, ge=1, description="torch CPU threads; None keeps torch's choice")
+
+
+class RecoverflyConfig(Section):
+    """Everything one run needs; `recoverfly config show` prints it resolved."""
+
+    preset: str = DEFAULT_PRESET
+    run: RunConfig = RunConfig()
+    sim: SimConfig = SimConfig()
+    events: EventsConfig = EventsConfig()
+    reward: RewardConfig = RewardConfig()
+    prompt: PromptConfig = PromptConfig()
+    data: DataConfig = DataConfig()
+    eval: EvalConfig = EvalConfig()
+    policy: PolicyConfig = PolicyConfig()
+    bc: BCConfig = BCConfig()
+    ppo: PPOConfig = PPOConfig()
+    replay: ReplayConfig = ReplayConfig()
+    curriculum: CurriculumConfig = CurriculumConfig()
+    kl: KLConfig = KLConfig()
+
+    # -- derived locations -------------------------------------------------------------
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.run.dir) if self.run.dir else Path("runs") / self.preset
+
+    @property
+    def data_dir(self) -> Path:
+        return Path(self.data.dir) if self.data.dir else self.run_dir / "data"
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump(mode="json")
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+    def section_hash(self, *sections: str) -> str:
+        """Stable hash of some sections: the key that decides whether an output is stale."""
+        payload = {name: self.to_dict()[name] for name in sections}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+    def with_overrides(self, overrides: dict[str, Any]) -> "RecoverflyConfig":
+        """A copy with dotted-key overrides applied and validated."""
+        raw = self.to_dict()
+        for key, value in overrides.items():
+            _set_dotted(raw, key, value)
+        return _validate(raw, source="override")
+
+
+# -- loading ---------------------------------------------------------------------------
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in PRESETS_DIR.glob("*.yaml"))
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc.__class__.__name__}: {str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a config file must hold a mapping of sections")
+    return data
+
+
+def _resolve_preset(name_or_path: str) -> tuple[str, dict[str, Any]]:
+    """Preset name or YAML path -> (preset name, raw dict with `base:` inheritance applied)."""
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        if not path.is_file():
+            raise ConfigError(f"config file {name_or_path!r} does not exist")
+        name = path.stem
+    else:
+        path = PRESETS_DIR / f"{name_or_path}.yaml"
+        if not path.is_file():
+            names = preset_names()
+            near = difflib.get_close_matches(name_or_path, names, n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise ConfigError(f"unknown preset {name_or_path!r}{hint}; presets: {', '.join(names)}")
+        name = name_or_path
+    raw = _read_yaml(path)
+    base = raw.pop("base", None)
+    if base is not None:
+        base_path = Path(base) if str(base).endswith((".yaml", ".yml")) else PRESETS_DIR / f"{base}.yaml"
+        if not base_path.is_absolute() and not base_path.is_file():
+            base_path = path.parent / str(base)
+        _, base_raw = _resolve_preset(str(base_path if base_path.is_file() else base))
+        base_raw.pop("preset", None)
+        raw = _deep_merge(base_raw, raw)
+    raw.setdefault("preset", name)
+    return name, raw
+
+
+def _deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def parse_overrides(items: list[str] | None) -> dict[str, Any]:
+    """`section.key=value` strings -> {dotted key: YAML-parsed value}."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected section.key=value")
+        try:
+            out[key.strip()] = yaml.safe_load(value) if value.strip() else None
+        except yaml.YAMLError:
+            out[key.strip()] = value
+    return out
+
+
+def _set_dotted(raw: dict[str, Any], key: str, value: Any) -> None:
+    parts = key.split(".")
+    node: Any = raw
+    model: type[Section] | None = RecoverflyConfig
+    for i, part in enumerate(parts):
+        fields = model.model_fields if model is not None else {}
+        if model is not None and part not in fields:
+            where = ".".join(parts[:i]) or "top level"
+            near = difflib.get_close_matches(part, list(fields), n=1)
+            hint = f" (did you mean {'.'.join(parts[:i] + [near[0]])!r}?)" if near else ""
+            raise ConfigError(f"--set {key}: unknown key {part!r} in {where}{hint}")
+        annotation = fields[part].annotation if model is not None else None
+        model = annotation if isinstance(annotation, type) and issubclass(annotation, Section) else None
+        if i == len(parts) - 1:
+            node[part] = value
+        else:
+            if not isinstance(node.get(part), dict):
+                if model is None:
+                    raise ConfigError(f"--set {key}: {'.'.join(parts[: i + 1])!r} is not a section")
+                node[part] = {}
+            node = node[part]
+
+
+def _format_error(exc: ValidationError, raw: dict[str, Any], source: str) -> str:
+    err = exc.errors()[0]
+    loc = ".".join(str(p) for p in err["loc"])
+    if err["type"] == "extra_forbidden":
+        parent_model: Any = RecoverflyConfig
+        for part in err["loc"][:-1]:
+            ann = parent_model.model_fields.get(str(part)).annotation if parent_model else None
+            parent_model = ann if isinstance(ann, type) and issubclass(ann, Section) else None
+        allowed = list(parent_model.model_fields) if parent_model else []
+        near = difflib.get_close_matches(str(err["loc"][-1]), allowed, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        return f"{source}: unknown key {loc!r}{hint}; allowed: {', '.join(allowed)}"
+    value = err.get("input")
+    return f"{source}: {loc} = {value!r} is not allowed: {err['msg']}"
+
+
+def _validate(raw: dict[str, Any], source: str) -> RecoverflyConfig:
+    try:
+        return RecoverflyConfig.model_validate(raw)
+    except ValidationError as exc:
+        raise ConfigError(_format_error(exc, raw, source)) from None
+
+
+def load_config(name_or_path: str | None = None, overrides: list[str] | dict[str, Any] | None = None) -> RecoverflyConfig:
+    """Preset (or YAML file) + overrides -> a validated config. Raises ConfigError."""
+    name, raw = _resolve_preset(name_or_path or DEFAULT_PRESET)
+    cfg = _validate(raw, source=f"config {name!r}")
+    if overrides:
+        pairs = overrides if isinstance(overrides, dict) else parse_overrides(overrides)
+        cfg = cfg.with_overrides(pairs)
+    return cfg
+
+
+__all__ = [
+    "RecoverflyConfig",
+    "RunConfig",
+    "SimConfig",
+    "EventsConfig",
+    "RewardConfig",
+    "PromptConfig",
+    "DataConfig",
+    "EvalConfig",
+    "PolicyConfig",
+    "BCConfig",
+    "PPOConfig",
+    "ReplayConfig",
+    "CurriculumConfig",
+    "KLConfig",
+    "load_config",
+    "parse_overrides",
+    "preset_names",
+]

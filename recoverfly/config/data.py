@@ -1,0 +1,52 @@
+"""Config of the generated TravelUAV-like dataset and of evaluation."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from recoverfly.config.base import Section
+
+# One long tail consistent with every total the paper states (Appendix A.1, BENCHMARK.md).
+PAPER_COMMON_COUNTS = (1545, 1232, 1010, 842, 710, 596, 520, 413, 330, 243, 170)
+PAPER_RARE_COUNTS = (59, 52, 45, 40, 36, 31, 31, 17)
+
+
+class DataConfig(Section):
+    """Counts, splits and scene geometry of the dataset that `prepare-data` generates."""
+
+    dir: str | None = Field(None, description="dataset directory; default RUN_DIR/data")
+    seed: int = 0
+    scale: float = Field(1.0, gt=0, le=1, description="shrinks every count, keeping the long tail")
+    common_counts: tuple[int, ...] = PAPER_COMMON_COUNTS
+    rare_counts: tuple[int, ...] = PAPER_RARE_COUNTS
+    test_seen: int = Field(1418, ge=1)
+    test_unseen_map: int = Field(958, ge=1)
+    test_unseen_object: int = Field(629, ge=1)
+    unseen_map_scenes: int = Field(4, ge=1, description="scenes used only by test-unseen-map")
+    easy_threshold_m: float = Field(250.0, gt=0, description="easy if reference path <= this")
+    city_size_m: float = Field(600.0, gt=50, description="side of the square city")
+    route_min_m: float = Field(40.0, gt=0)
+    route_max_m: float = Field(450.0, gt=0)
+    expert_grid_m: float = Field(2.0, gt=0, description="cell size of the expert's planning grid")
+
+    @model_validator(mode="after")
+    def _routes(self) -> "DataConfig":
+        if self.route_min_m >= self.route_max_m:
+            raise ValueError("route_min_m must be below route_max_m")
+        return self
+
+
+class EvalConfig(Section):
+    """Closed-loop evaluation protocol (TravelUAV metrics)."""
+
+    seeds: tuple[int, ...] = (1, 42, 12345)
+    split: Literal["seen", "unseen-map", "unseen-object", "all"] = "all"
+    max_episodes: int | None = Field(None, ge=1, description="cap per split, for quick looks")
+    osr_mode: Literal["achieved", "commanded"] = "achieved"
+    greedy: bool = True
+    temperature: float = Field(1.0, gt=0)
+    num_envs: int = Field(8, ge=1, description="episodes stepped together (batched policy)")
+    num_workers: int = Field(0, ge=0, description="env worker processes; 0 runs envs in-process")
+    fixed_command: tuple[float, float, float] = (2.5, 0.0, 0.0)

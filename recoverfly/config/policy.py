@@ -1,0 +1,59 @@
+"""Config of the textual VLA policy and of behaviour cloning."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from recoverfly.config.base import Section
+
+
+class BackboneConfig(Section):
+    """A Llama-family causal LM built from config (or loaded from `path`)."""
+
+    path: str | None = Field(None, description="local AutoModelForCausalLM checkpoint to load")
+    hidden_size: int = Field(128, ge=8)
+    num_layers: int = Field(2, ge=1)
+    num_heads: int = Field(4, ge=1)
+    intermediate_size: int = Field(256, ge=8)
+    max_position_embeddings: int = Field(256, ge=16)
+    vocab_size: int = Field(512, ge=64, description="text vocabulary of the local tokenizer")
+
+
+class VisionConfig(Section):
+    """Small patch/conv encoder + projector: a few visual tokens per view."""
+
+    channels: int = Field(32, ge=4)
+    tokens_per_view: int = Field(4, ge=1)
+
+
+class LoraConfig(Section):
+    r: int = Field(8, ge=1)
+    alpha: int = Field(16, ge=1)
+    dropout: float = Field(0.0, ge=0, lt=1)
+    target_modules: tuple[str, ...] = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+
+
+class PolicyConfig(Section):
+    backbone: BackboneConfig = BackboneConfig()
+    vision: VisionConfig = VisionConfig()
+    lora: LoraConfig = LoraConfig()
+    value_hidden: int = Field(64, ge=1)
+
+
+class BCConfig(Section):
+    """Behaviour cloning on the expert's per-step commands (`recoverfly pretrain`)."""
+
+    train: Literal["full", "lora"] = "full"
+    epochs: int = Field(2, ge=1)
+    batch_size: int = Field(32, ge=1)
+    lr: float = Field(1e-3, gt=0)
+    weight_decay: float = Field(0.01, ge=0)
+    warmup_steps: int = Field(10, ge=0)
+    schedule_decay: float = Field(0.01, ge=0, le=1, description="final LR as a share of the peak")
+    grad_clip: float = Field(1.0, gt=0)
+    val_fraction: float = Field(0.05, ge=0, lt=1)
+    max_episodes: int | None = Field(None, ge=1, description="cap on training episodes used")
+    augment: bool = Field(False, description="add perturbed states with the expert's recovery command")
+    augment_fraction: float = Field(0.3, ge=0, le=1)

@@ -1,0 +1,104 @@
+"""The episode record (one task of the benchmark) and validated JSONL IO.
+
+A record holds everything a closed-loop episode needs: the scene, the target and distractor
+objects, the start pose, the instruction, the expert's reference path and per-step commands.
+Reading refuses a truncated or edited file with the file name, line and what is wrong.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Iterable, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from recoverfly.errors import DataError
+
+Split = Literal["train", "test-seen", "test-unseen-map", "test-unseen-object"]
+SPLITS: tuple[Split, ...] = ("train", "test-seen", "test-unseen-map", "test-unseen-object")
+# CLI split names -> file split names.
+EVAL_SPLITS: dict[str, Split] = {
+    "seen": "test-seen",
+    "unseen-map": "test-unseen-map",
+    "unseen-object": "test-unseen-object",
+}
+
+
+class Record(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ObjectRecord(Record):
+    """An object placed for an episode; the world builds its primitives from the catalogue."""
+
+    category: str
+    colour: str
+    size: str
+    position: tuple[float, float, float]
+    yaw: float = 0.0
+
+
+class Pose(Record):
+    x: float
+    y: float
+    z: float
+    yaw: float
+
+
+class EpisodeRecord(Record):
+    id: str
+    split: Split
+    scene: str
+    target: ObjectRecord
+    distractors: tuple[ObjectRecord, ...] = ()
+    start: Pose
+    instruction: str
+    reference_path: tuple[tuple[float, float, float], ...] = Field(min_length=2)
+    reference_length: float = Field(ge=0)
+    difficulty: Literal["easy", "hard"]
+    expert_actions: tuple[tuple[float, float, float, int], ...] = Field(
+        description="per-step (dx, dz, dpsi, land) commands of the expert"
+    )
+
+    @property
+    def goal(self) -> tuple[float, float, float]:
+        """Where NE is measured: the last point of the reference path (TravelUAV's convention)."""
+        return self.reference_path[-1]
+
+
+def write_jsonl(path: Path, records: Iterable[Record]) -> None:
+    """Write records one per line, atomically (temporary name, then rename)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w") as fh:
+        for rec in records:
+            fh.write(json.dumps(rec.model_dump(mode="json"), sort_keys=True, separators=(",", ":")))
+            fh.write("\n")
+    os.replace(tmp, path)
+
+
+def read_episodes(path: Path) -> list[EpisodeRecord]:
+    """Read and validate an episode file; DataError names the file, the line and the problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: dataset file is missing")
+    out: list[EpisodeRecord] = []
+    text = path.read_text()
+    if text and not text.endswith("\n"):
+        raise DataError(f"{path}: line {text.count(chr(10)) + 1}: truncated (no final newline)")
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            raise DataError(f"{path}: line {lineno}: empty line")
+        try:
+            raw = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise DataError(f"{path}: line {lineno}: not valid JSON ({exc.msg})") from None
+        try:
+            out.append(EpisodeRecord.model_validate(raw))
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            loc = ".".join(str(p) for p in err["loc"]) or "record"
+            raise DataError(f"{path}: line {lineno}: {loc}: {err['msg']}") from None
+    return out
