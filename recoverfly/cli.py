@@ -1,0 +1,287 @@
+"""The `recoverfly` command line: parse options, load the config, call one function.
+
+Heavy libraries (torch, transformers, pybullet) are imported inside the commands, so that
+`--help` and `config show` stay instant. User errors (`UserError`) become one line on stderr
+and exit code 2; nothing here prints a traceback for bad input.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from pathlib import Path
+from typing import Callable, Optional
+
+import typer
+
+from recoverfly.errors import UserError
+
+app = typer.Typer(
+    help="Failure-aware RL post-training of UAV vision-language-action policies (RecoverFly).",
+    no_args_is_help=True,
+    pretty_exceptions_show_locals=False,
+    add_completion=False,
+)
+config_app = typer.Typer(help="Inspect the resolved configuration.", no_args_is_help=True)
+bench_app = typer.Typer(help="Speed benchmarks that print measured figures.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+app.add_typer(bench_app, name="bench")
+
+ConfigOpt = typer.Option(None, "-c", "--config", help="preset name (tiny, default, paper, ...) or YAML path")
+SetOpt = typer.Option(None, "--set", help="override: section.key=value (repeatable)")
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code=2)
+
+
+def user_errors(fn: Callable) -> Callable:
+    """Turn UserError into one clear line and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except UserError as exc:
+            _fail(str(exc))
+        except KeyboardInterrupt:
+            typer.echo("interrupted; re-run the same command to resume", err=True)
+            raise typer.Exit(code=130)
+
+    return wrapper
+
+
+def _load(config: Optional[str], overrides: Optional[list[str]], extra: dict | None = None):
+    from recoverfly.config import load_config
+
+    cfg = load_config(config, overrides)
+    if extra:
+        cfg = cfg.with_overrides({k: v for k, v in extra.items() if v is not None})
+    return cfg
+
+
+def _seeds(text: Optional[str]) -> Optional[list[int]]:
+    if text is None:
+        return None
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise UserError(f"--seeds {text!r}: expected comma-separated integers, e.g. 1,42,12345") from None
+    if not seeds:
+        raise UserError("--seeds: give at least one seed")
+    return seeds
+
+
+# -- config ----------------------------------------------------------------------------
+
+@config_app.command("show")
+@user_errors
+def config_show(config: Optional[str] = ConfigOpt, set_: Optional[list[str]] = SetOpt) -> None:
+    """Print the resolved, validated config as YAML."""
+    typer.echo(_load(config, set_).to_yaml(), nl=False)
+
+
+# -- data ------------------------------------------------------------------------------
+
+@app.command("prepare-data")
+@user_errors
+def prepare_data_cmd(
+    config: Optional[str] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
+    out: Optional[Path] = typer.Option(None, "--out", help="dataset directory (same as --set data.dir=PATH)"),
+    force: bool = typer.Option(False, "--force", help="rebuild even if the dataset is up to date"),
+) -> None:
+    """Generate the TravelUAV-like dataset (manifest + one JSONL per split)."""
+    from recoverfly.data.prepare import prepare_data
+
+    cfg = _load(config, set_, {"data.dir": str(out) if out else None})
+    path = prepare_data(cfg, force=force)
+    typer.echo(f"dataset ready: {path}")
+
+
+# -- policy ----------------------------------------------------------------------------
+
+@app.command("pretrain")
+@user_errors
+def pretrain_cmd(
+    config: Optional[str] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
+    out: Optional[Path] = typer.Option(None, "--out", help="checkpoint directory (default RUN_DIR/init)"),
+    resume: bool = typer.Option(False, "--resume", help="continue an interrupted run"),
+) -> None:
+    """Behaviour cloning on the expert demonstrations: the initial policy."""
+    from recoverfly.rl.bc import pretrain
+
+    cfg = _load(config, set_)
+    path = pretrain(cfg, out=out, resume=resume)
+    typer.echo(f"initial policy: {path}")
+
+
+def _train(stage: int, config, set_, init, out, resume) -> None:
+    from recoverfly.rl.trainer import train_stage
+
+    if stage not in (1, 2):
+        raise UserError(f"--stage {stage}: allowed values are 1 and 2")
+    cfg = _load(config, set_)
+    path = train_stage(cfg, stage=stage, init=init, out=out, resume=resume)
+    typer.echo(f"stage {stage} policy: {path}")
+
+
+InitOpt = typer.Option(None, "--init", help="policy to start from (default: RUN_DIR/init or RUN_DIR/stage1)")
+OutOpt = typer.Option(None, "--out", help="output directory (default RUN_DIR/stage1 or RUN_DIR/stage2)")
+ResumeOpt = typer.Option(False, "--resume", help="continue an interrupted run from its last checkpoint")
+
+
+@app.command("train")
+@user_errors
+def train_cmd(
+    stage: int = typer.Option(..., "--stage", help="curriculum stage: 1 or 2"),
+    config: Optional[str] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
+    init: Optional[Path] = InitOpt,
+    out: Optional[Path] = OutOpt,
+    resume: bool = ResumeOpt,
+) -> None:
+    """RecoverFly RL post-training of one curriculum stage."""
+    _train(stage, config, set_, init, out, resume)
+
+
+@app.command("train-stage1")
+@user_errors
+def train_stage1_cmd(
+    config: Optional[str] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
+    init: Optional[Path] = InitOpt,
+    out: Optional[Path] = OutOpt,
+    resume: bool = ResumeOpt,
+) -> None:
+    """Alias of `train --stage 1`."""
+    _train(1, config, set_, init, out, resume)
+
+
+@app.command("train-stage2")
+@user_errors
+def train_stage2_cmd(
+    config: Optional[str] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
+    init: Optional[Path] = InitOpt,
+    out: Optional[Path] = OutOpt,
+    resume: bool = ResumeOpt,
+) -> None:
+    """Alias of `train --stage 2`."""
+    _train(2, config, set_, init, out, resume)
+
+
+# -- evaluation ------------------------------------------------------------------------
+
+@app.command("evaluate")
+@user_errors
+def evaluate_cmd(
+    config: Optional[str] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
+    policy: Optional[str] = typer.Option(
+        None, "--policy", help="expert | random | fixed | CHECKPOINT_DIR (default: newest of stage2, stage1, init)"
+    ),
+    split: Optional[str] = typer.Option(None, "--split", help="seen | unseen-map | unseen-object | all"),
+    seeds: Optional[str] = typer.Option(None, "--seeds", help="comma-separated evaluation seeds, e.g. 1,42,12345"),
+    out: Optional[Path] = typer.Option(None, "--out", help="output directory (default RUN_DIR/eval/<policy>)"),
+    as_json: bool = typer.Option(False, "--json", help="print metrics.json to stdout instead of a table"),
+) -> None:
+    """Closed-loop evaluation: NE, SR, OSR, SPL on Full / Easy / Hard, mean and std over seeds."""
+    from recoverfly.eval.evaluate import evaluate
+
+    cfg = _load(config, set_, {"eval.split": split, "eval.seeds": _seeds(seeds)})
+    result = evaluate(cfg, policy=policy, out=out, show=not as_json)
+    if as_json:
+        typer.echo(json.dumps(result.metrics, indent=2))
+
+
+# -- studies and reports ---------------------------------------------------------------
+
+@app.command("pipeline")
+@user_errors
+def pipeline_cmd(
+    config: Optional[str] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
+    out: Optional[Path] = typer.Option(None, "--out", help="run directory (default runs/<preset>)"),
+    seeds: Optional[str] = typer.Option(None, "--seeds", help="evaluation seeds, e.g. 1,42,12345"),
+) -> None:
+    """prepare-data -> pretrain -> train stage 1 -> stage 2 -> evaluate -> report, resumable."""
+    from recoverfly.pipeline import run_pipeline
+
+    cfg = _load(config, set_, {"run.dir": str(out) if out else None, "eval.seeds": _seeds(seeds)})
+    report = run_pipeline(cfg)
+    typer.echo(f"report: {report}")
+
+
+@app.command("study")
+@user_errors
+def study_cmd(
+    study: str = typer.Option(..., "--study", help="ablations | sampling | ppo"),
+    config: Optional[str] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
+    seeds: Optional[str] = typer.Option(None, "--seeds", help="evaluation seeds"),
+) -> None:
+    """Run every variant of a study from one shared dataset and initial policy."""
+    from recoverfly.pipeline import run_study
+
+    cfg = _load(config, set_, {"eval.seeds": _seeds(seeds)})
+    path = run_study(cfg, study)
+    typer.echo(f"study written: {path}")
+
+
+@app.command("report")
+@user_errors
+def report_cmd(
+    kind: str = typer.Argument(..., help="main | ablations | sampling | replay | ppo | all"),
+    run_dirs: Optional[list[Path]] = typer.Argument(None, help="run or study directories"),
+    config: Optional[str] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
+    out: Optional[Path] = typer.Option(None, "--out", help="report directory (default RUN_DIR/report)"),
+) -> None:
+    """Tables in the paper's layouts (terminal, Markdown, LaTeX, CSV) and PNG figures."""
+    from recoverfly.pipeline import build_report
+
+    cfg = _load(config, set_)
+    paths = build_report(cfg, kind, run_dirs or [], out)
+    for p in paths:
+        typer.echo(str(p))
+
+
+# -- benchmarks ------------------------------------------------------------------------
+
+@bench_app.command("env")
+@user_errors
+def bench_env_cmd(config: Optional[str] = ConfigOpt, set_: Optional[list[str]] = SetOpt) -> None:
+    """Env steps/s (1 process and 2 workers) and the bare camera render cost."""
+    from recoverfly.bench import bench_env
+
+    bench_env(_load(config, set_))
+
+
+@bench_app.command("policy")
+@user_errors
+def bench_policy_cmd(config: Optional[str] = ConfigOpt, set_: Optional[list[str]] = SetOpt) -> None:
+    """ms per policy step: our batched constrained decoder vs transformers' generate()."""
+    from recoverfly.bench import bench_policy
+
+    bench_policy(_load(config, set_))
+
+
+@bench_app.command("train")
+@user_errors
+def bench_train_cmd(config: Optional[str] = ConfigOpt, set_: Optional[list[str]] = SetOpt) -> None:
+    """Rollout env-steps/s, PPO update tokens/s and where the time goes."""
+    from recoverfly.bench import bench_train
+
+    bench_train(_load(config, set_))
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,157 @@
+"""Agents that `evaluate` can run: the baselines (expert, random, fixed) and a trained policy.
+
+An agent acts for a batch of env slots at once. `begin(slot, episode, seed)` tells it that a slot
+starts (or restarts) an episode, so per-episode state (the expert's step index, a random
+stream) is keyed by slot.
+"""
+
+from __future__ import annotations
+
+import zlib
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from recoverfly.config import RecoverflyConfig
+from recoverfly.data.episodes import EpisodeRecord
+from recoverfly.errors import MissingPrerequisite, UserError
+
+BASELINES = ("expert", "random", "fixed")
+
+
+def make_action(command, land: bool = False, invalid: bool = False) -> dict:
+    return {
+        "command": np.asarray(command, dtype=np.float32),
+        "land": int(land),
+        "invalid": int(invalid),
+    }
+
+
+class Agent(Protocol):
+    name: str
+
+    def begin(self, slot: int, episode: EpisodeRecord, seed: int) -> None: ...
+
+    def act(self, slots: list[int], observations: list[dict]) -> list[dict]: ...
+
+
+class ExpertAgent:
+    """Replays the privileged planner's commands: the analogue of the paper's Human row."""
+
+    name = "expert"
+
+    def __init__(self) -> None:
+        self._plans: dict[int, tuple] = {}
+        self._step: dict[int, int] = {}
+
+    def begin(self, slot: int, episode: EpisodeRecord, seed: int) -> None:
+        self._plans[slot] = episode.expert_actions
+        self._step[slot] = 0
+
+    def act(self, slots: list[int], observations: list[dict]) -> list[dict]:
+        actions = []
+        for slot in slots:
+            plan, k = self._plans[slot], self._step[slot]
+            self._step[slot] = k + 1
+            if k >= len(plan):  # past the plan: land where we are
+                actions.append(make_action((0.0, 0.0, 0.0), land=True))
+                continue
+            dx, dz, dpsi, land = plan[k]
+            actions.append(make_action((dx, dz, dpsi), land=bool(land)))
+        return actions
+
+
+class RandomAgent:
+    """Uniform commands over the configured ranges, never LAND (the paper's Random Action)."""
+
+    name = "random"
+
+    def __init__(self, cfg: RecoverflyConfig) -> None:
+        a = cfg.sim.actions
+        self._lo = np.array([a.forward[0], a.vertical[0], a.yaw[0]])
+        self._hi = np.array([a.forward[1], a.vertical[1], a.yaw[1]])
+        self._rng: dict[int, np.random.Generator] = {}
+
+    def begin(self, slot: int, episode: EpisodeRecord, seed: int) -> None:
+        self._rng[slot] = np.random.default_rng([seed, zlib.crc32(episode.id.encode())])
+
+    def act(self, slots: list[int], observations: list[dict]) -> list[dict]:
+        return [make_action(self._rng[s].uniform(self._lo, self._hi)) for s in slots]
+
+
+class FixedAgent:
+    """The same predefined command every step (the paper's Fixed Action)."""
+
+    name = "fixed"
+
+    def __init__(self, cfg: RecoverflyConfig) -> None:
+        self._command = cfg.eval.fixed_command
+
+    def begin(self, slot: int, episode: EpisodeRecord, seed: int) -> None:
+        pass
+
+    def act(self, slots: list[int], observations: list[dict]) -> list[dict]:
+        return [make_action(self._command) for _ in slots]
+
+
+class PolicyAgent:
+    """A trained VLA checkpoint, decoded greedily by default (as AerialVLA evaluates)."""
+
+    def __init__(self, cfg: RecoverflyConfig, checkpoint: Path, name: str | None = None) -> None:
+        import torch
+
+        from recoverfly.policy.checkpoint import load_policy
+
+        self.name = name or checkpoint.name
+        self._policy = load_policy(checkpoint, cfg)
+        self._policy.eval()
+        self._greedy = cfg.eval.greedy
+        self._temperature = cfg.eval.temperature
+        self._generator = torch.Generator().manual_seed(cfg.run.seed)
+
+    def begin(self, slot: int, episode: EpisodeRecord, seed: int) -> None:
+        if not self._greedy:
+            self._generator.manual_seed(seed)
+
+    def act(self, slots: list[int], observations: list[dict]) -> list[dict]:
+        from recoverfly.policy.decode import act
+        from recoverfly.policy.inputs import build_inputs
+
+        inputs = build_inputs(self._policy, observations)
+        out = act(self._policy, inputs, greedy=self._greedy, temperature=self._temperature, generator=self._generator)
+        return out.actions
+
+
+CHECKPOINT_ORDER = ("stage2", "stage1", "init")
+
+
+def is_checkpoint(path: Path) -> bool:
+    return (Path(path) / "policy.json").is_file()
+
+
+def newest_checkpoint(cfg: RecoverflyConfig) -> Path:
+    """The newest of RUN_DIR/stage2, stage1, init."""
+    for name in CHECKPOINT_ORDER:
+        path = cfg.run_dir / name
+        if is_checkpoint(path):
+            return path
+    raise MissingPrerequisite(
+        f"no policy checkpoint in {cfg.run_dir} (looked for stage2, stage1, init): run `recoverfly pretrain` first"
+    )
+
+
+def make_agent(cfg: RecoverflyConfig, policy: str | None) -> Agent:
+    """`expert | random | fixed | CHECKPOINT_DIR`, or the newest checkpoint of the run."""
+    if policy == "expert":
+        return ExpertAgent()
+    if policy == "random":
+        return RandomAgent(cfg)
+    if policy == "fixed":
+        return FixedAgent(cfg)
+    if policy is None:
+        return PolicyAgent(cfg, newest_checkpoint(cfg))
+    path = Path(policy)
+    if not path.exists():
+        raise UserError(f"--policy {policy!r}: not a baseline ({', '.join(BASELINES)}) nor an existing checkpoint directory")
+    return PolicyAgent(cfg, path)

@@ -1,0 +1,152 @@
+"""`recoverfly evaluate`: closed-loop evaluation with TravelUAV metrics, resumable.
+
+Results are appended to `episodes.jsonl` one line per finished episode, so an interrupted run
+skips what is already there; `metrics.json` is recomputed from all lines at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from recoverfly.config import RecoverflyConfig
+from recoverfly.data.episodes import EVAL_SPLITS
+from recoverfly.errors import DataError, UserError
+from recoverfly.eval.agents import Agent, make_agent
+from recoverfly.eval.runner import run_jobs
+
+
+@dataclass
+class EvalResult:
+    metrics: dict
+    out_dir: Path
+
+
+def eval_splits(cfg: RecoverflyConfig) -> list[str]:
+    return list(EVAL_SPLITS) if cfg.eval.split == "all" else [cfg.eval.split]
+
+
+def _read_done(path: Path) -> list[dict]:
+    """Lines already written; a torn last line (killed mid-write) is dropped and rewritten."""
+    if not path.is_file():
+        return []
+    lines = path.read_text().splitlines(keepends=True)
+    done: list[dict] = []
+    for lineno, line in enumerate(lines, start=1):
+        try:
+            done.append(json.loads(line))
+        except json.JSONDecodeError:
+            if lineno == len(lines):
+                break
+            raise DataError(f"{path}: line {lineno}: not valid JSON; delete the file to re-run") from None
+    if len(done) != len(lines) or (lines and not lines[-1].endswith("\n")):
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("".join(json.dumps(d, sort_keys=True) + "\n" for d in done))
+        os.replace(tmp, path)
+    return done
+
+
+def _check_meta(out_dir: Path, meta: dict) -> None:
+    """Refuse to mix results of another policy or protocol into one directory."""
+    path = out_dir / "eval_meta.json"
+    if path.is_file():
+        old = json.loads(path.read_text())
+        if old != meta:
+            changed = sorted(k for k in set(old) | set(meta) if old.get(k) != meta.get(k))
+            raise UserError(
+                f"{out_dir} holds results of another evaluation ({', '.join(changed)} differ): "
+                "use another --out or delete that directory"
+            )
+        return
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def evaluate(
+    cfg: RecoverflyConfig,
+    policy: str | None = None,
+    out: Path | None = None,
+    show: bool = True,
+    agent: Agent | None = None,
+    progress: bool = True,
+) -> EvalResult:
+    """Evaluate one policy on the configured splits and seeds; write episodes.jsonl and metrics.json."""
+    from recoverfly.data.prepare import load_dataset
+    from recoverfly.eval.metrics import aggregate
+
+    dataset = load_dataset(cfg)
+    agent = agent or make_agent(cfg, policy)
+    out_dir = Path(out) if out else cfg.run_dir / "eval" / agent.name
+    out_dir.mkdir(parents=True, exist_ok=True)
+    splits = eval_splits(cfg)
+    seeds = list(cfg.eval.seeds)
+    _check_meta(
+        out_dir,
+        {
+            "policy": str(policy) if policy else agent.name,
+            "data": cfg.section_hash("data"),
+            "protocol": cfg.section_hash("sim", "events", "prompt", "eval"),
+        },
+    )
+
+    jobs = []
+    for split in splits:
+        episodes = dataset.split(EVAL_SPLITS[split])
+        if cfg.eval.max_episodes:
+            episodes = episodes[: cfg.eval.max_episodes]
+        jobs += [(ep, seed) for seed in seeds for ep in episodes]
+    wanted = {(ep.id, seed) for ep, seed in jobs}
+
+    episodes_path = out_dir / "episodes.jsonl"
+    done = [d for d in _read_done(episodes_path) if (d["episode_id"], d["seed"]) in wanted]
+    have = {(d["episode_id"], d["seed"]) for d in done}
+    todo = [job for job in jobs if (job[0].id, job[1]) not in have]
+
+    with episodes_path.open("a") as fh, _progress(progress, len(jobs), len(have), agent.name) as advance:
+        def on_result(line: dict) -> None:
+            fh.write(json.dumps(line, sort_keys=True) + "\n")
+            fh.flush()
+            done.append(line)
+            advance()
+
+        run_jobs(cfg, agent, todo, on_result)
+
+    metrics = aggregate(done, seeds)
+    tmp = out_dir / "metrics.json.tmp"
+    tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    os.replace(tmp, out_dir / "metrics.json")
+    if show:
+        _show(metrics, agent.name)
+    return EvalResult(metrics=metrics, out_dir=out_dir)
+
+
+class _progress:
+    """A rich progress bar over episodes (a no-op when disabled)."""
+
+    def __init__(self, enabled: bool, total: int, completed: int, name: str) -> None:
+        self.enabled, self.total, self.completed, self.name = enabled, total, completed, name
+
+    def __enter__(self):
+        if not self.enabled:
+            return lambda: None
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+        self._bar = Progress("[bold]evaluate", "{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+        self._bar.__enter__()
+        task = self._bar.add_task(self.name, total=self.total, completed=self.completed)
+        return lambda: self._bar.advance(task)
+
+    def __exit__(self, *exc) -> None:
+        if self.enabled:
+            self._bar.__exit__(*exc)
+
+
+def _show(metrics: dict, name: str) -> None:
+    from rich.console import Console
+
+    from recoverfly.report.build import metrics_table
+
+    Console().print(metrics_table(metrics, name))

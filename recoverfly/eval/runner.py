@@ -1,0 +1,112 @@
+"""Run a list of (episode, seed) jobs closed-loop through the vectorised env with one agent.
+
+Each job is played to its end; a result line is handed to `on_result` as soon as the episode
+ends, so the caller can append it to disk and an interrupted evaluation can resume.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Callable, Iterable
+
+import numpy as np
+
+from recoverfly.config import RecoverflyConfig
+from recoverfly.data.episodes import EpisodeRecord, Pose
+from recoverfly.eval.agents import Agent
+
+Job = tuple[EpisodeRecord, int]  # (episode, evaluation seed)
+
+
+def jitter_start(episode: EpisodeRecord, seed: int, radius: float) -> EpisodeRecord:
+    """The evaluation seed's only effect on the world: a small rigid shift of the start position.
+
+    A greedy policy in a deterministic simulator would otherwise give identical results for
+    every seed; the paper reports mean and std over seeds, so each seed perturbs the start.
+    """
+    if radius <= 0:
+        return episode
+    rng = np.random.default_rng([seed, *episode.id.encode()])
+    angle = rng.uniform(0, 2 * math.pi)
+    r = radius * math.sqrt(rng.uniform())
+    s = episode.start
+    start = Pose(x=s.x + r * math.cos(angle), y=s.y + r * math.sin(angle), z=s.z, yaw=s.yaw)
+    return episode.model_copy(update={"start": start})
+
+
+def result_line(job: Job, summary: dict, final_info: dict) -> dict:
+    """One `episodes.jsonl` line in TravelUAV's terms (NE to the reference path's end)."""
+    episode, seed = job
+    position = np.asarray(final_info["position"], dtype=float)
+    ne = float(np.linalg.norm(position - np.asarray(episode.goal, dtype=float)))
+    return {
+        "episode_id": episode.id,
+        "split": episode.split,
+        "scene": episode.scene,
+        "difficulty": episode.difficulty,
+        "seed": int(seed),
+        "success": bool(summary["success"]),
+        "oracle_success": bool(summary["oracle_success"]),
+        "ne": round(ne, 4),
+        "path_length": round(float(summary["path_length"]), 4),
+        "gt_length": round(float(episode.reference_length), 4),
+        "steps": int(summary["steps"]),
+        "termination": summary["termination"] or "timeout",
+    }
+
+
+def run_jobs(
+    cfg: RecoverflyConfig,
+    agent: Agent,
+    jobs: Iterable[Job],
+    on_result: Callable[[dict], None],
+    num_envs: int | None = None,
+    num_workers: int | None = None,
+    env_factory: Callable | None = None,
+) -> int:
+    """Play every job to its end; returns the number of episodes played."""
+    from recoverfly.sim.vector import VectorEnv
+
+    queue: deque[Job] = deque(jobs)
+    if not queue:
+        return 0
+    n = min(num_envs or cfg.eval.num_envs, len(queue))
+    current: dict[int, Job | None] = {}
+    jitter = cfg.eval.start_jitter_m
+
+    def source(slot: int) -> EpisodeRecord | None:
+        job = queue.popleft() if queue else None
+        current[slot] = job
+        if job is None:
+            return None
+        episode = jitter_start(job[0], job[1], jitter)
+        agent.begin(slot, episode, job[1])
+        return episode
+
+    factory = env_factory or VectorEnv
+    played = 0
+    venv = factory(cfg, num_envs=n, num_workers=cfg.eval.num_workers if num_workers is None else num_workers,
+                   episode_source=source)
+    with venv:
+        finished: dict[int, Job | None] = {}
+        observations = venv.reset()
+        while any(obs is not None for obs in observations):
+            slots = [i for i, obs in enumerate(observations) if obs is not None]
+            acts = agent.act(slots, [observations[i] for i in slots])
+            actions: list[dict | None] = [None] * n
+            for slot, action in zip(slots, acts):
+                actions[slot] = action
+            finished = {slot: current.get(slot) for slot in slots}
+            observations, _, _, _, infos = venv.step(actions)
+            for slot in slots:
+                info = infos[slot]
+                if info.get("restarted"):
+                    job = current[slot]
+                    if job is not None:
+                        agent.begin(slot, jitter_start(job[0], job[1], jitter), job[1])
+                    continue
+                if "episode" in info:
+                    on_result(result_line(finished[slot], info["episode"], info["final_info"]))
+                    played += 1
+    return played
