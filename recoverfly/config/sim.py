@@ -35,6 +35,7 @@ class SimConfig(Section):
     near: float = Field(0.1, gt=0)
     far: float = Field(150.0, gt=1)
     down_camera: bool = True
+    front_pitch_deg: float = Field(15.0, ge=0, le=60, description="front camera pitched down by this, deg")
     drone_radius: float = Field(0.5, gt=0, description="swept-sphere radius for collisions, m")
     max_altitude: float = Field(60.0, gt=1, description="ceiling, m; flying above it is a collision")
     min_altitude: float = Field(0.5, ge=0, description="ground clearance, m; below it is a collision")
@@ -87,3 +88,4 @@ class PromptConfig(Section):
 
     hint: Literal["per_step", "initial", "none"] = "per_step"
     template: str = "Fly {direction} and find the target. {description}"
+    max_chars: int = Field(256, ge=32, description="prompt text is cut to this many characters")

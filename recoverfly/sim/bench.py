@@ -1,0 +1,134 @@
+"""`bench_env`: env steps/s (one in-process env, 2-worker VectorEnv) against the bare render.
+
+The bare render is the two getCameraImage calls alone, replayed at every pose the env rendered
+(steps and resets) in the last episode's world, so step/bare = env time / bare render time. Targets (printed,
+not asserted): step <= 1.25 x bare render, 2 workers >= 1.7 x one env.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Sequence
+
+import numpy as np
+
+from recoverfly.config import RecoverflyConfig
+from recoverfly.data.episodes import EpisodeRecord
+from recoverfly.sim.world import DronePose
+
+STEP_TARGET = 1.25
+SCALING_TARGET = 1.7
+
+
+def _random_action(rng: np.random.Generator) -> dict:
+    """A cautious random command (short forward moves, small turns) so episodes last."""
+    return {"command": np.array([rng.uniform(0.5, 3.0), rng.uniform(-0.5, 0.5), rng.uniform(-0.4, 0.4)],
+                                np.float32), "land": 0, "invalid": 0}
+
+
+def _cycle(episodes: Sequence[EpisodeRecord]):
+    k = [0]
+
+    def source(_slot: int) -> EpisodeRecord:
+        ep = episodes[k[0] % len(episodes)]
+        k[0] += 1
+        return ep
+
+    return source
+
+
+def _bench_single(cfg, episodes, seconds, scene_lookup, object_builder):
+    from recoverfly.sim.env import UavVlnEnv
+
+    env = UavVlnEnv(cfg, scene_lookup, object_builder)
+    rng = np.random.default_rng(0)
+    source = _cycle(episodes)
+    env.reset(options={"episode": source(0)})
+    for _ in range(20):  # warm-up (shape caches, first scene)
+        _, _, te, tr, _ = env.step(_random_action(rng))
+        if te or tr:
+            env.reset(options={"episode": source(0)})
+    poses, steps, renders = [], 0, 0
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        _, _, te, tr, _ = env.step(_random_action(rng))
+        poses.append(env.pose)
+        steps += 1
+        renders += 1
+        if te or tr:
+            env.reset(options={"episode": source(0)})
+            poses.append(env.pose)
+            renders += 1
+    elapsed = time.perf_counter() - t0
+    # Bare render at the same poses, same world (the last scene).
+    world = env.world
+    t1 = time.perf_counter()
+    for pose in poses:
+        world.bare_render(pose)
+    bare_total = time.perf_counter() - t1
+    env.close()
+    return steps / elapsed, elapsed / steps, bare_total / len(poses), elapsed / bare_total, renders / steps
+
+
+def _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_workers, num_envs):
+    from recoverfly.sim.vector import VectorEnv
+
+    rng = np.random.default_rng(1)
+    with VectorEnv(cfg, num_envs, num_workers, _cycle(episodes), scene_lookup, object_builder) as vec:
+        vec.reset()
+        for _ in range(10):
+            vec.step([_random_action(rng) for _ in range(num_envs)])
+        steps = 0
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            vec.step([_random_action(rng) for _ in range(num_envs)])
+            steps += num_envs
+        return steps / (time.perf_counter() - t0)
+
+
+def bench_env(
+    cfg: RecoverflyConfig,
+    episodes: Sequence[EpisodeRecord] | None = None,
+    seconds: float = 5.0,
+    scene_lookup=None,
+    object_builder=None,
+    num_workers: int = 2,
+) -> dict[str, float]:
+    """Measure env throughput; without episodes, a synthetic 100-building city is used."""
+    if not episodes:
+        from recoverfly.sim.testing import city_episodes, fixture_object, fixture_scene
+
+        episodes = city_episodes(16)
+        scene_lookup, object_builder = fixture_scene, fixture_object
+    sps, step_s, bare_s, ratio, renders_per_step = _bench_single(cfg, episodes, seconds, scene_lookup, object_builder)
+    vec_sps = _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_workers, 2 * num_workers)
+    return {
+        "image_size": cfg.sim.image_size,
+        "single_steps_per_s": sps,
+        "step_ms": step_s * 1e3,
+        "bare_render_ms": bare_s * 1e3,
+        "renders_per_step": renders_per_step,
+        "step_over_render": ratio,
+        "workers": num_workers,
+        "vector_steps_per_s": vec_sps,
+        "vector_over_single": vec_sps / sps,
+    }
+
+
+def format_bench(r: dict[str, float]) -> str:
+    """Human-readable figures with the targets."""
+    return "\n".join([
+        f"image size            {r['image_size']} px",
+        f"one env               {r['single_steps_per_s']:.0f} steps/s ({r['step_ms']:.2f} ms/step, "
+        f"{r['renders_per_step']:.2f} renders/step incl. resets)",
+        f"bare render           {r['bare_render_ms']:.2f} ms (front RGB-D + down RGB)",
+        f"step / bare render    {r['step_over_render']:.2f}x (target <= {STEP_TARGET}x)",
+        f"{r['workers']} workers             {r['vector_steps_per_s']:.0f} steps/s "
+        f"= {r['vector_over_single']:.2f}x one env (target >= {SCALING_TARGET}x)",
+    ])
+
+
+if __name__ == "__main__":  # python -m recoverfly.sim.bench
+    from recoverfly.config import load_config
+
+    print(format_bench(bench_env(load_config("tiny", {}), seconds=3.0)))

@@ -1,0 +1,288 @@
+"""`VectorEnv`: N `UavVlnEnv` slots stepped together, in-process or in worker processes.
+
+Same-step auto-reset: when slot i's episode ends, `infos[i]` carries `final_observation`,
+`final_info` and `episode` (the finished record's id and summary) and the returned observation
+is the first one of the slot's next episode from `episode_source(i)` (or None: the slot idles).
+
+Workers (`num_workers > 0`) are 'spawn' processes, each holding a contiguous share of the
+slots and talking over a pipe. A worker that dies is restarted and every episode it was running
+is re-run from its start: that slot's observation is the episode's first observation again and
+`infos[i]["restarted"] = True` (the caller discards the partial trajectory). Nothing is dropped.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import traceback
+from typing import Any, Callable
+
+import numpy as np
+
+from recoverfly.config import RecoverflyConfig
+from recoverfly.data.episodes import EpisodeRecord
+
+EpisodeSource = Callable[[int], EpisodeRecord | None]
+POLL_S = 0.05
+
+
+class WorkerCrashed(RuntimeError):
+    """A worker kept dying: its episodes could not be re-run within the restart limit."""
+
+
+class EnvWorkerError(RuntimeError):
+    """An env raised inside a worker (a bug or bad input, not a crash): not retried."""
+
+
+def _serve(envs: dict, cmd: str, payload: dict) -> dict:
+    if cmd == "reset":
+        return {s: envs[s].reset(options={"episode": ep}) for s, ep in payload.items()}
+    if cmd == "step":
+        return {s: envs[s].step(a) for s, a in payload.items()}
+    raise ValueError(f"unknown worker command {cmd!r}")
+
+
+def _make_envs(cfg, slots, scene_lookup, object_builder) -> dict:
+    from recoverfly.sim.env import UavVlnEnv
+
+    return {s: UavVlnEnv(cfg, scene_lookup, object_builder) for s in slots}
+
+
+def _worker_main(conn, cfg, slots, scene_lookup, object_builder) -> None:
+    envs = _make_envs(cfg, slots, scene_lookup, object_builder)
+    try:
+        while True:
+            cmd, payload = conn.recv()
+            if cmd == "close":
+                break
+            try:
+                conn.send(("ok", _serve(envs, cmd, payload)))
+            except Exception as exc:  # report, keep serving
+                conn.send(("err", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        for env in envs.values():
+            env.close()
+
+
+class _InProcess:
+    """Envs in this process; never crashes, so it is never restarted."""
+
+    def __init__(self, cfg, slots, scene_lookup, object_builder):
+        self.slots = slots
+        self.envs = _make_envs(cfg, slots, scene_lookup, object_builder)
+        self._result: dict | None = None
+
+    def submit(self, cmd: str, payload: dict) -> None:
+        self._result = _serve(self.envs, cmd, payload)
+
+    def collect(self) -> dict:
+        out, self._result = self._result, None
+        return out
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+
+
+class _Process:
+    """One worker process and its pipe; `collect` raises ConnectionError if the worker died."""
+
+    def __init__(self, ctx, cfg, slots, scene_lookup, object_builder):
+        self.slots = slots
+        self._args = (ctx, cfg, slots, scene_lookup, object_builder)
+        self._start()
+
+    def _start(self) -> None:
+        ctx, cfg, slots, scene_lookup, object_builder = self._args
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child, cfg, slots, scene_lookup, object_builder),
+                                daemon=True)
+        self.proc.start()
+        child.close()  # so the parent sees EOF when the worker dies
+
+    def restart(self) -> None:
+        self.close(timeout=0.5)
+        self._start()
+
+    def submit(self, cmd: str, payload: dict) -> None:
+        try:
+            self.conn.send((cmd, payload))
+        except (BrokenPipeError, ConnectionError, OSError) as exc:
+            raise ConnectionError("worker pipe closed") from exc
+
+    def collect(self) -> dict:
+        try:
+            while not self.conn.poll(POLL_S):
+                if not self.proc.is_alive():
+                    raise ConnectionError(f"worker exited with code {self.proc.exitcode}")
+            status, out = self.conn.recv()
+        except (EOFError, BrokenPipeError, ConnectionResetError, OSError) as exc:
+            raise ConnectionError("worker died") from exc
+        if status == "err":
+            raise EnvWorkerError(out)
+        return out
+
+    def close(self, timeout: float = 5.0) -> None:
+        if self.proc.is_alive():
+            try:
+                self.conn.send(("close", None))
+            except (BrokenPipeError, ConnectionError, OSError):
+                pass
+            self.proc.join(timeout)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(timeout)
+        self.conn.close()
+
+
+def episode_summary(episode: EpisodeRecord, info: dict, terminated: bool) -> dict[str, Any]:
+    """What a finished episode reports: the evaluation and rollout code read these keys."""
+    return {
+        "id": episode.id,
+        "success": bool(info["success"]),
+        "oracle_success": bool(info["oracle_success"]),
+        "steps": int(info["step"]),
+        "path_length": float(info["path_length"]),
+        "distance": float(info["distance"]),
+        "termination": info["event"] if terminated else "timeout",
+    }
+
+
+class VectorEnv:
+    """N env slots with same-step auto-reset; see the module docstring."""
+
+    def __init__(
+        self,
+        cfg: RecoverflyConfig,
+        num_envs: int,
+        num_workers: int = 0,
+        episode_source: EpisodeSource | None = None,
+        scene_lookup=None,
+        object_builder=None,
+        start_method: str = "spawn",
+        max_restarts: int = 3,
+    ):
+        if num_envs < 1:
+            raise ValueError("num_envs must be at least 1")
+        if episode_source is None:
+            raise ValueError("VectorEnv needs an episode_source(slot) -> EpisodeRecord | None")
+        self.num_envs = num_envs
+        self.episode_source = episode_source
+        self.max_restarts = max_restarts
+        self.episodes: list[EpisodeRecord | None] = [None] * num_envs
+        self.restarts = 0
+        shares = [list(map(int, a)) for a in np.array_split(np.arange(num_envs), max(1, min(num_workers, num_envs)))]
+        if num_workers <= 0:
+            self._backends = [_InProcess(cfg, list(range(num_envs)), scene_lookup, object_builder)]
+        else:
+            ctx = mp.get_context(start_method)
+            self._backends = [_Process(ctx, cfg, s, scene_lookup, object_builder) for s in shares]
+        self._owner = {s: b for b, be in enumerate(self._backends) for s in be.slots}
+
+    # -- the round trip with crash recovery -------------------------------------------------
+    def _run(self, cmd: str, payload: dict[int, Any]) -> tuple[dict[int, Any], set[int]]:
+        """Send `cmd` for the given slots to their backends at once and gather the results.
+        A crashed backend is restarted and all its active episodes re-run from their start
+        (their results are then (obs, info) of the reset; the slots come back in the set)."""
+        by_backend: dict[int, dict[int, Any]] = {}
+        for s, v in payload.items():
+            by_backend.setdefault(self._owner[s], {})[s] = v
+        crashed: list[int] = []
+        for b, part in by_backend.items():
+            try:
+                self._backends[b].submit(cmd, part)
+            except ConnectionError:
+                crashed.append(b)
+        results: dict[int, Any] = {}
+        for b in by_backend:
+            if b in crashed:
+                continue
+            try:
+                results.update(self._backends[b].collect())
+            except ConnectionError:
+                crashed.append(b)
+        restarted: set[int] = set()
+        for b in crashed:
+            out = self._recover(b)
+            results.update(out)
+            restarted.update(out)
+        return results, restarted
+
+    def _recover(self, b: int) -> dict[int, Any]:
+        be = self._backends[b]
+        for _ in range(self.max_restarts):
+            self.restarts += 1
+            be.restart()
+            active = {s: self.episodes[s] for s in be.slots if self.episodes[s] is not None}
+            if not active:
+                return {}
+            try:
+                be.submit("reset", active)
+                return be.collect()
+            except ConnectionError:
+                continue
+        raise WorkerCrashed(f"env worker for slots {be.slots} died {self.max_restarts} times in a row")
+
+    # -- API -------------------------------------------------------------------------------
+    def reset(self) -> list[dict | None]:
+        """Ask `episode_source` for every slot and reset; None for an idle slot."""
+        self.episodes = [self.episode_source(i) for i in range(self.num_envs)]
+        results, _ = self._run("reset", {i: ep for i, ep in enumerate(self.episodes) if ep is not None})
+        return [results[i][0] if i in results else None for i in range(self.num_envs)]
+
+    def step(self, actions: list[Any]):
+        """Step every active slot; returns (obs, rewards, terminated, truncated, infos)."""
+        if len(actions) != self.num_envs:
+            raise ValueError(f"expected {self.num_envs} actions, got {len(actions)}")
+        n = self.num_envs
+        obs: list[dict | None] = [None] * n
+        rewards = np.zeros(n, np.float32)
+        term = np.zeros(n, bool)
+        trunc = np.zeros(n, bool)
+        infos: list[dict] = [{} for _ in range(n)]
+        payload = {}
+        for i, a in enumerate(actions):
+            if self.episodes[i] is None:
+                continue
+            if a is None:
+                raise ValueError(f"slot {i} runs an episode but got no action")
+            payload[i] = a
+        results, restarted = self._run("step", payload)
+        finished: dict[int, EpisodeRecord | None] = {}
+        for i, res in results.items():
+            if i in restarted:
+                obs[i], infos[i] = res[0], dict(res[1], restarted=True)
+                continue
+            o, r, te, tr, info = res
+            obs[i], rewards[i], term[i], trunc[i], infos[i] = o, r, te, tr, dict(info)
+            if te or tr:
+                ep = self.episodes[i]
+                infos[i]["final_observation"] = o
+                infos[i]["final_info"] = info
+                infos[i]["episode"] = episode_summary(ep, info, bool(te))
+                nxt = self.episode_source(i)
+                self.episodes[i] = nxt
+                finished[i] = nxt
+                obs[i] = None
+        pending = {i: ep for i, ep in finished.items() if ep is not None}
+        if pending:
+            res2, restarted2 = self._run("reset", pending)
+            for i, (o, info) in res2.items():
+                obs[i] = o
+                if i in restarted2:
+                    infos[i]["restarted"] = True
+                if i in pending:
+                    infos[i]["reset_info"] = info
+        return obs, rewards, term, trunc, infos
+
+    def close(self) -> None:
+        for be in self._backends:
+            be.close()
+        self._backends = []
+
+    def __enter__(self) -> "VectorEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
