@@ -14,7 +14,6 @@ import numpy as np
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EpisodeRecord
-from recoverfly.sim.world import DronePose
 
 STEP_TARGET = 1.25
 SCALING_TARGET = 1.7

@@ -74,7 +74,7 @@ class World:
         self._capsules: dict[int, int] = {}
         self._object_bodies: list[int] = []
         self.target_bodies: tuple[int, ...] = ()
-        self.ceiling = min(sim_cfg.max_altitude, scene.ceiling) if scene.ceiling > 0 else sim_cfg.max_altitude
+        self.ceiling = sim_cfg.max_altitude  # SceneSpec.ceiling is nominal; the config decides
         n = sim_cfg.image_size
         self._proj = p.computeProjectionMatrixFOV(sim_cfg.fov_deg, 1.0, sim_cfg.near, sim_cfg.far)
         self._size = n

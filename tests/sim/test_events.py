@@ -1,14 +1,11 @@
 """EventTracker rules (Appendix B.1), priorities and the terminate / truncation switches."""
 
-import pytest
-
 from recoverfly.config.sim import EventsConfig
 from recoverfly.sim.events import EventTracker
 
 
 def _run(tracker, steps):
     return [tracker.update(*s) for s in steps]
-
 
 def test_still_inside_is_success_outside_is_stuck():
     t = EventTracker(EventsConfig())
@@ -20,13 +17,11 @@ def test_still_inside_is_success_outside_is_stuck():
     outs = _run(t, [(0.0, 30.0)] * 10)
     assert outs[9].event == "stuck" and outs[9].terminated and not t.succeeded
 
-
 def test_a_real_move_resets_the_still_count():
     t = EventTracker(EventsConfig())
     t.reset(30.0)
     outs = _run(t, [(0.0, 30.0)] * 9 + [(0.2, 30.0)] + [(0.0, 30.0)] * 9)
     assert all(o.event is None for o in outs)
-
 
 def test_away_needs_strict_consecutive_increases():
     t = EventTracker(EventsConfig())
@@ -34,7 +29,6 @@ def test_away_needs_strict_consecutive_increases():
     outs = _run(t, [(1.0, 50.0 + k) for k in range(1, 10)] + [(1.0, 59.0)] + [(1.0, 60.0 + k) for k in range(10)])
     assert [o.event for o in outs[:19]] == [None] * 19
     assert outs[19].event == "away"
-
 
 def test_land_and_collision_priority():
     t = EventTracker(EventsConfig())
@@ -44,7 +38,6 @@ def test_land_and_collision_priority():
     assert t.update(0.0, 20.0, land=True).event == "success"  # radius is inclusive
     t.reset(5.0)
     assert t.update(0.0, 5.0, land=True, collided=True).event == "collision"
-
 
 def test_timeout_termination_or_truncation():
     t = EventTracker(EventsConfig(max_steps=3))
@@ -56,7 +49,6 @@ def test_timeout_termination_or_truncation():
     outs = _run(t, [(1.0, 99.0), (1.0, 98.0), (1.0, 97.0)])
     assert outs[2].event == "timeout" and outs[2].truncated and not outs[2].terminated
 
-
 def test_non_terminating_event_fires_again():
     cfg = EventsConfig(terminate={"success": True, "collision": True, "stuck": False, "away": True,
                                   "early_stop": True, "timeout": True})
@@ -65,7 +57,6 @@ def test_non_terminating_event_fires_again():
     outs = _run(t, [(0.0, 30.0)] * 20)
     assert [k for k, o in enumerate(outs) if o.event == "stuck"] == [9, 19]
     assert not any(o.terminated for o in outs)
-
 
 def test_oracle_success_is_sticky():
     t = EventTracker(EventsConfig())

@@ -59,7 +59,7 @@ def test_ground_ceiling_and_bounds_are_analytic(wall):
     r, lo = CFG.drone_radius, CFG.min_altitude
     assert wall.sweep((0, 0, 5), (0, 0, lo + r - 0.05))
     assert not wall.sweep((0, 0, 5), (0, 0, lo + r + 0.05))
-    assert wall.sweep((0, 0, 55), (0, 0, 60.5))  # ceiling: min(sim 60, scene 60)
+    assert wall.sweep((0, 0, 55), (0, 0, 60.5))  # ceiling: cfg.sim.max_altitude = 60
     assert not wall.sweep((0, 0, 55), (0, 0, 59.9))
     assert wall.sweep((-95, 0, 10), (-99.6, 0, 10))  # map edge at -100
     assert not wall.sweep((-95, 0, 10), (-99.4, 0, 10))

@@ -1,0 +1,17 @@
+"""bench_env runs end to end on the synthetic city and reports consistent figures."""
+
+import pytest
+
+from recoverfly.config import RecoverflyConfig
+from recoverfly.sim.bench import bench_env, format_bench
+
+
+def test_bench_env_reports_all_figures():
+    cfg = RecoverflyConfig().with_overrides({"sim.image_size": 32})
+    r = bench_env(cfg, seconds=0.3)
+    assert r["single_steps_per_s"] > 0 and r["vector_steps_per_s"] > 0 and r["workers"] == 2
+    assert r["step_over_render"] == pytest.approx(r["step_ms"] / (r["bare_render_ms"] * r["renders_per_step"]))
+    assert r["vector_over_single"] == r["vector_steps_per_s"] / r["single_steps_per_s"]
+    assert 1.0 <= r["renders_per_step"] <= 2.0
+    text = format_bench(r)
+    assert "target <= 1.25x" in text and "target >= 1.7x" in text

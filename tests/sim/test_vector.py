@@ -1,0 +1,117 @@
+"""VectorEnv: same-step auto-reset, idle slots, in-process == worker results, crash restart."""
+
+import os
+
+import numpy as np
+import pytest
+
+from recoverfly.config import RecoverflyConfig
+from recoverfly.sim.testing import fixture_episode, fixture_object, fixture_scene
+from recoverfly.sim.vector import VectorEnv, WorkerCrashed
+
+CFG = RecoverflyConfig().with_overrides({"sim.image_size": 64, "events.max_steps": 6})
+
+
+def act(dx=0.0, dz=0.0, dpsi=0.0, land=0):
+    return {"command": np.array([dx, dz, dpsi], np.float32), "land": land, "invalid": 0}
+
+
+def queues(per_slot):
+    """episode_source serving each slot its own list, then None (idle)."""
+    qs = [list(q) for q in per_slot]
+    return lambda slot: qs[slot].pop(0) if qs[slot] else None
+
+
+EP_A = fixture_episode(target=(10.0, 0.0, 0.0), episode_id="a")  # LAND here is a success
+EP_B = fixture_episode(start=(5.0, 5.0, 12.0, 1.0), episode_id="b")
+EP_C = fixture_episode(scene="fixture-wall", start=(2.5, 0.0, 10.0, 0.0), target=(40.0, 0.0, 0.0), episode_id="c")
+
+
+def test_same_step_auto_reset_and_idle_slots():
+    with VectorEnv(CFG, 2, 0, queues([[EP_A, EP_B], [EP_C]]), fixture_scene, fixture_object) as vec:
+        obs = vec.reset()
+        assert obs[0]["pose"].tolist() == [0.0, 0.0, 10.0, 0.0]
+        obs, rew, te, tr, infos = vec.step([act(land=1), act(5)])
+        assert te.tolist() == [True, False] and rew[0] == pytest.approx(3.0)
+        ep = infos[0]["episode"]
+        assert ep == {"id": "a", "success": True, "oracle_success": True, "steps": 1, "path_length": 0.0,
+                      "distance": pytest.approx(np.hypot(10, 10)), "termination": "success"}
+        assert infos[0]["final_info"]["event"] == "success"
+        assert infos[0]["final_observation"]["pose"].tolist() == [0.0, 0.0, 10.0, 0.0]
+        assert obs[0]["pose"].tolist() == pytest.approx([5.0, 5.0, 12.0, 1.0])  # already episode b
+        obs, rew, te, tr, infos = vec.step([act(1), act(5)])  # slot 1 hits the wall
+        assert infos[1]["episode"]["termination"] == "collision" and obs[1] is None  # idle now
+        assert rew.dtype == np.float32 and rew[1] == pytest.approx(-2.0)
+        obs, rew, te, tr, infos = vec.step([act(1), None])
+        assert obs[1] is None and infos[1] == {} and rew[1] == 0.0
+        with pytest.raises(ValueError):
+            vec.step([None, None])
+
+
+def _script(vec, n_steps):
+    """Fixed actions; returns everything observable."""
+    trace = []
+    obs = vec.reset()
+    trace.append([o["front_rgb"].copy() if o is not None else None for o in obs])
+    for k in range(n_steps):
+        actions = [act(1.0 + 0.5 * i, 0.2 * (k % 3 - 1), 0.1 * i) if obs[i] is not None else None
+                   for i in range(vec.num_envs)]
+        obs, rew, te, tr, infos = vec.step(actions)
+        trace.append((rew.tolist(), te.tolist(), tr.tolist(), [i.get("episode") for i in infos],
+                      [o["front_depth"].copy() if o is not None else None for o in obs]))
+    return trace
+
+
+def _assert_same(t1, t2):
+    assert len(t1) == len(t2)
+    for a, b in zip(t1[1:], t2[1:]):
+        assert a[:4] == b[:4]
+        for x, y in zip(a[4], b[4]):
+            assert (x is None) == (y is None)
+            if x is not None:
+                np.testing.assert_array_equal(x, y)
+
+
+def test_workers_match_in_process_and_a_killed_worker_is_restarted():
+    eps = [[EP_B, EP_A], [EP_C, EP_B], [EP_A, EP_C]]
+    with VectorEnv(CFG, 3, 0, queues(eps), fixture_scene, fixture_object) as vec:
+        ref = _script(vec, 14)
+    assert sum(1 for step in ref[1:] for e in step[3] if e) == 6  # every episode finished
+    with VectorEnv(CFG, 3, 2, queues(eps), fixture_scene, fixture_object) as vec:
+        _assert_same(ref, _script(vec, 14))
+
+    # Kill the worker holding slots 0 and 1 mid-episode: both episodes re-run from their start.
+    with VectorEnv(CFG, 3, 2, queues(eps), fixture_scene, fixture_object) as vec:
+        obs = vec.reset()
+        vec.step([act(1.0), act(1.0), act(1.0)])
+        vec._backends[0].proc.kill()
+        vec._backends[0].proc.join()
+        obs, rew, te, tr, infos = vec.step([act(1.0), act(1.0), act(1.0)])
+        assert infos[0]["restarted"] and infos[1]["restarted"] and "restarted" not in infos[2]
+        assert obs[0]["pose"].tolist() == pytest.approx([5.0, 5.0, 12.0, 1.0])  # EP_B's start again
+        assert infos[0]["step"] == 0 and vec.restarts == 1
+        finished = []
+        for _ in range(20):
+            actions = [act(1.0) if o is not None else None for o in obs]
+            if all(a is None for a in actions):
+                break
+            obs, rew, te, tr, infos = vec.step(actions)
+            finished += [i["episode"]["id"] for i in infos if "episode" in i]
+        # nothing dropped: every slot's two episodes run to their end exactly once
+        assert sorted(finished) == ["a", "a", "b", "b", "c", "c"]
+
+
+def _crashing_builder(rec):
+    """Kills its worker process for the target at x = 66.6 (an episode that always crashes)."""
+    if rec.position[0] == 66.6:
+        os._exit(3)
+    return fixture_object(rec)
+
+
+def test_an_episode_that_always_kills_its_worker_raises_after_the_restart_limit():
+    bad = fixture_episode(target=(66.6, 0.0, 0.0), episode_id="bad")
+    with VectorEnv(CFG, 1, 1, queues([[EP_A, bad]]), fixture_scene, _crashing_builder, max_restarts=2) as vec:
+        vec.reset()
+        with pytest.raises(WorkerCrashed, match="2 times"):
+            vec.step([act(land=1)])  # A ends, the reset into `bad` kills the worker every time
+        assert vec.restarts == 2
