@@ -1,0 +1,198 @@
+"""TravelUAV metrics (NE, SR, OSR, SPL) on Full/Easy/Hard, and their mean/std over seeds.
+
+Pure functions over per-episode result dicts (one line of `eval/<policy>/episodes.jsonl`):
+`episode_id, split, scene, difficulty, seed, success, oracle_success, ne, path_length,
+gt_length, steps, termination`.
+
+Conventions (see BENCHMARK.md "Metrics"):
+- SR, OSR, SPL are percentages; NE is the mean final distance to the goal in metres.
+- SPL term: S * L / max(L, P) with L = max(gt_length - 20, 0) (TravelUAV's reference length
+  minus the success radius). When L = P = 0 the ratio is defined as 1, so an episode that
+  succeeds without moving from inside the target region scores S * 1; L = 0 < P gives 0.
+- An empty subset (e.g. no hard episodes) has n = 0 and None for every metric, never NaN.
+- Over seeds: mean and *population* std (ddof = 0) of the per-seed values; one seed gives
+  std 0. A seed with no episodes in a subset is left out of that subset's mean.
+- Per-seed keys in metrics.json are strings (JSON object keys); `n` of an aggregated subset
+  is the total number of episode results over all seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+from recoverfly.errors import DataError
+
+EVAL_SPLIT_NAMES: tuple[str, ...] = ("seen", "unseen-map", "unseen-object")
+SUBSETS: tuple[str, ...] = ("full", "easy", "hard")
+METRIC_KEYS: tuple[str, ...] = ("NE", "SR", "OSR", "SPL")
+RESULT_KEYS: tuple[str, ...] = (
+    "episode_id", "split", "scene", "difficulty", "seed", "success", "oracle_success",
+    "ne", "path_length", "gt_length", "steps", "termination",
+)
+_SPLIT_ALIASES = {f"test-{name}": name for name in EVAL_SPLIT_NAMES}
+
+
+def canonical_split(name: str) -> str:
+    """Map a file split name ("test-seen") or a CLI name ("seen") to the metrics name."""
+    split = _SPLIT_ALIASES.get(name, name)
+    if split not in EVAL_SPLIT_NAMES:
+        raise DataError(f"unknown evaluation split {name!r}; expected one of {', '.join(EVAL_SPLIT_NAMES)}")
+    return split
+
+
+def spl_term(success: bool, gt_length: float, path_length: float, success_radius: float = 20.0) -> float:
+    """One episode's SPL contribution in [0, 1] (see the module docstring for L = P = 0)."""
+    if not success:
+        return 0.0
+    ref = max(float(gt_length) - success_radius, 0.0)
+    path = max(float(path_length), 0.0)
+    denom = max(ref, path)
+    return 1.0 if denom == 0.0 else ref / denom
+
+
+def summarize(results: Sequence[Mapping[str, Any]], success_radius: float = 20.0) -> dict[str, Any]:
+    """NE (m), SR, OSR, SPL (%) and n over a list of episode results; None metrics if empty."""
+    n = len(results)
+    if n == 0:
+        return {"NE": None, "SR": None, "OSR": None, "SPL": None, "n": 0}
+    return {
+        "NE": sum(float(r["ne"]) for r in results) / n,
+        "SR": 100.0 * sum(bool(r["success"]) for r in results) / n,
+        "OSR": 100.0 * sum(bool(r["oracle_success"]) for r in results) / n,
+        "SPL": 100.0 * sum(
+            spl_term(r["success"], r["gt_length"], r["path_length"], success_radius) for r in results
+        ) / n,
+        "n": n,
+    }
+
+
+def split_metrics(results: Sequence[Mapping[str, Any]], success_radius: float = 20.0) -> dict[str, dict]:
+    """`{"full", "easy", "hard"}` summaries; easy/hard by each result's `difficulty`."""
+    for r in results:
+        if r["difficulty"] not in ("easy", "hard"):
+            raise DataError(f"episode {r['episode_id']}: difficulty {r['difficulty']!r} is not easy|hard")
+    return {
+        "full": summarize(results, success_radius),
+        "easy": summarize([r for r in results if r["difficulty"] == "easy"], success_radius),
+        "hard": summarize([r for r in results if r["difficulty"] == "hard"], success_radius),
+    }
+
+
+def mean_std(values: Iterable[float | None]) -> tuple[float | None, float | None]:
+    """Mean and population std (ddof=0) of the non-None values; (None, None) if there are none."""
+    vals = [float(v) for v in values if v is not None]
+    if not vals:
+        return None, None
+    mean = sum(vals) / len(vals)
+    return mean, math.sqrt(sum((v - mean) ** 2 for v in vals) / len(vals))
+
+
+def aggregate(
+    results: Sequence[Mapping[str, Any]],
+    seeds: Sequence[int] | None = None,
+    success_radius: float = 20.0,
+) -> dict[str, dict]:
+    """The metrics.json structure from episode results (all splits found in `results`).
+
+    `seeds=None` uses every seed present; otherwise only the listed seeds are aggregated and a
+    listed seed without results still appears in `per_seed` with n = 0, so it is visible.
+    """
+    check_results(results)
+    seed_list = sorted({int(r["seed"]) for r in results}) if seeds is None else [int(s) for s in seeds]
+    wanted = set(seed_list)
+    by_split: dict[str, list[Mapping[str, Any]]] = {}
+    for r in results:  # every split in the input appears, even if none of its seeds is wanted
+        rows = by_split.setdefault(canonical_split(r["split"]), [])
+        if int(r["seed"]) in wanted:
+            rows.append(r)
+    out: dict[str, dict] = {}
+    for split in [s for s in EVAL_SPLIT_NAMES if s in by_split]:
+        rows = by_split[split]
+        per_seed = {
+            str(seed): split_metrics([r for r in rows if int(r["seed"]) == seed], success_radius)
+            for seed in seed_list
+        }
+        entry: dict[str, Any] = {}
+        for subset in SUBSETS:
+            block: dict[str, Any] = {}
+            for key in METRIC_KEYS:
+                mean, std = mean_std(
+                    per_seed[s][subset][key] for s in per_seed if per_seed[s][subset]["n"] > 0
+                )
+                block[key], block[f"{key}_std"] = mean, std
+            block["n"] = sum(per_seed[s][subset]["n"] for s in per_seed)
+            entry[subset] = block
+        entry["per_seed"] = per_seed
+        terminations: dict[str, int] = {}
+        for r in rows:
+            terminations[str(r["termination"])] = terminations.get(str(r["termination"]), 0) + 1
+        entry["terminations"] = dict(sorted(terminations.items()))
+        out[split] = entry
+    return out
+
+
+def check_results(results: Sequence[Mapping[str, Any]]) -> None:
+    """Refuse results that lack a field or repeat an (episode_id, seed) pair."""
+    seen: set[tuple[str, int]] = set()
+    for i, r in enumerate(results):
+        missing = [k for k in RESULT_KEYS if k not in r]
+        if missing:
+            raise DataError(f"episode result {i}: missing field(s) {', '.join(missing)}")
+        key = (str(r["episode_id"]), int(r["seed"]))
+        if key in seen:
+            raise DataError(f"episode {key[0]} seed {key[1]} appears twice")
+        seen.add(key)
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    """Read a JSON-lines file; DataError names the file and line of a bad record."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: file is missing")
+    out = []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError as exc:
+            raise DataError(f"{path}: line {lineno}: not valid JSON ({exc.msg})") from None
+    return out
+
+
+def read_episode_results(path: Path) -> list[dict]:
+    """Read and check `eval/<policy>/episodes.jsonl`."""
+    results = read_jsonl(path)
+    try:
+        check_results(results)
+    except DataError as exc:
+        raise DataError(f"{path}: {exc}") from None
+    return results
+
+
+def read_metrics(path: Path) -> dict:
+    """Read `eval/<policy>/metrics.json`; DataError if it is not a JSON object."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: file is missing")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{path}: not valid JSON ({exc.msg})") from None
+    if not isinstance(data, dict):
+        raise DataError(f"{path}: expected a JSON object of splits")
+    return data
+
+
+def write_metrics(path: Path, metrics: Mapping[str, Any]) -> Path:
+    """Write metrics.json atomically (temporary name, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(metrics, indent=2, sort_keys=False) + "\n")
+    os.replace(tmp, path)
+    return path

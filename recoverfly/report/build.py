@@ -1,0 +1,337 @@
+"""The `recoverfly report` commands: read run/study directories, build tables and figures.
+
+Layouts read (see docs/ARCHITECTURE.md):
+- run dir: `eval/<policy>/{metrics.json,episodes.jsonl}`, `stageN/{log.jsonl,replay_pool.json}`,
+  `data/manifest.json`, and optionally `studies/<study>/` study dirs.
+- study dir: `study.json` = {"study": name, "kind"?: ablations|sampling|ppo,
+  "replay_pair"?: [baseline, new], "variants": [{"name", "label", "components": {...}}]},
+  `<variant>/eval/final/...`, `<variant>/stage*/...`, `init/eval/init/metrics.json`.
+Anything missing is named in the table notes (or raises MissingPrerequisite when nothing at all
+is there), never skipped silently.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+from rich.text import Text
+
+from recoverfly.errors import DataError, MissingPrerequisite, UserError
+from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, read_episode_results, read_jsonl, read_metrics
+from recoverfly.eval.transitions import transitions_by_split
+from recoverfly.report import figures
+from recoverfly.report.render import FORMATS, atomic_write_text, to_markdown, to_rich, write_table
+from recoverfly.report.tables import (
+    Entry, Table, ablation_table, main_table, ppo_table, replay_table, sampling_table,
+)
+
+REPORT_KINDS = ("main", "ablations", "sampling", "replay", "ppo", "all")
+STUDY_KINDS = ("ablations", "sampling", "ppo")
+POLICY_ORDER = ("expert", "random", "fixed", "init", "final")
+POLICY_LABELS = {
+    "expert": "Expert (privileged)",
+    "random": "Random Action",
+    "fixed": "Fixed Action",
+    "init": "BC init (AerialVLA analogue)",
+    "final": "RecoverFly",
+}
+STAGES = ("stage1", "stage2")
+
+
+@dataclass
+class Section:
+    """What one builder produced: tables, figure paths and notes for report.md."""
+
+    heading: str
+    tables: list[Table] = field(default_factory=list)
+    figures: list[Path] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+# -- loading ------------------------------------------------------------------------------
+def load_entry(metrics_path: Path, label: str, **kwargs: Any) -> Entry:
+    """An Entry whose metrics are None when the file is missing (a corrupt file raises)."""
+    metrics_path = Path(metrics_path)
+    metrics = read_metrics(metrics_path) if metrics_path.is_file() else None
+    return Entry(label, metrics, str(metrics_path), **kwargs)
+
+
+def load_study(study_dir: Path) -> dict[str, Any]:
+    """Read and check `study.json`."""
+    path = Path(study_dir) / "study.json"
+    if not path.is_file():
+        raise MissingPrerequisite(f"{path}: no study.json — is {study_dir} a study directory?")
+    try:
+        study = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{path}: not valid JSON ({exc.msg})") from None
+    if not isinstance(study, dict) or not isinstance(study.get("variants"), list) or "study" not in study:
+        raise DataError(f'{path}: expected {{"study": name, "variants": [...]}}')
+    for i, v in enumerate(study["variants"]):
+        if not isinstance(v, dict) or "name" not in v:
+            raise DataError(f"{path}: variants[{i}] has no name")
+    return study
+
+
+def _named(table: Table, study: dict[str, Any]) -> Table:
+    """Prefix the table's file name with the study name unless they coincide."""
+    name = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in str(study["study"]))
+    if name != table.name:
+        table.name = f"{name}_{table.name}"
+    return table
+
+
+def study_kind(study: dict[str, Any], study_dir: Path) -> str:
+    kind = study.get("kind", study["study"])
+    if kind not in STUDY_KINDS:
+        raise DataError(f"{Path(study_dir) / 'study.json'}: study kind {kind!r} is not one of "
+                        f"{', '.join(STUDY_KINDS)} (set \"kind\")")
+    return kind
+
+
+def variant_entries(study_dir: Path, study: dict[str, Any]) -> list[Entry]:
+    study_dir = Path(study_dir)
+    return [load_entry(study_dir / v["name"] / "eval" / "final" / "metrics.json", v.get("label", v["name"]),
+                       components=v.get("components", {}))
+            for v in study["variants"]]
+
+
+def init_entry(study_dir: Path, study: dict[str, Any]) -> Entry:
+    path = Path(study_dir) / "init" / "eval" / "init" / "metrics.json"
+    return load_entry(path, study.get("init_label", POLICY_LABELS["init"]))
+
+
+def stage_logs(run_dir: Path) -> tuple[list[list[dict]], list[Path]]:
+    """Per-stage log records (stage 1 first) and the stage log paths that are missing.
+
+    A single-stage run has no stage2 log, so callers name missing logs only when none exist.
+    """
+    logs, missing = [], []
+    for stage in STAGES:
+        path = Path(run_dir) / stage / "log.jsonl"
+        if path.is_file():
+            logs.append(read_jsonl(path))
+        else:
+            missing.append(path)
+    return logs, missing
+
+
+# -- builders -----------------------------------------------------------------------------
+def main_section(run_dir: Path, prefix: str = "") -> Section:
+    """Tables 1-3 for one run dir: one table per evaluation split present."""
+    run_dir = Path(run_dir)
+    eval_dir = run_dir / "eval"
+    extra = sorted(p.name for p in eval_dir.iterdir() if p.is_dir() and p.name not in POLICY_ORDER) \
+        if eval_dir.is_dir() else []
+    entries = [
+        load_entry(eval_dir / name / "metrics.json", POLICY_LABELS.get(name, name),
+                   reference=name == "expert", rule_before=name in ("random", "final"))
+        for name in (*POLICY_ORDER, *extra)
+    ]
+    present = [e for e in entries if e.metrics is not None]
+    if not present:
+        raise MissingPrerequisite(f"{eval_dir}: no evaluation results (metrics.json) — run `recoverfly evaluate` first")
+    section = Section(f"Main results ({run_dir})")
+    for split in EVAL_SPLIT_NAMES:
+        if any(split in e.metrics for e in present):
+            table = main_table(split, entries)
+            if prefix:
+                table.name, table.title = f"{prefix}_{table.name}", f"{table.title} ({prefix})"
+            section.tables.append(table)
+        else:
+            section.notes.append(f"no {split} results in {eval_dir}")
+    return section
+
+
+def ablations_section(study_dir: Path) -> Section:
+    study = load_study(study_dir)
+    variants = variant_entries(study_dir, study)
+    components: list[str] = []
+    for v in variants:
+        components += [k for k in v.components if k not in components]
+    table = ablation_table(init_entry(study_dir, study), variants, components)
+    return Section(f"Ablations ({study_dir})", [_named(table, study)])
+
+
+def sampling_section(study_dir: Path) -> Section:
+    study = load_study(study_dir)
+    table = sampling_table(variant_entries(study_dir, study))
+    return Section(f"Scene sampling ({study_dir})", [_named(table, study)])
+
+
+def ppo_section(study_dir: Path, fig_dir: Path | None = None) -> Section:
+    """Table 7 and, with `fig_dir`, Figure 8 (average return per step of each variant)."""
+    study = load_study(study_dir)
+    section = Section(f"Token- vs sequence-level PPO ({study_dir})",
+                      [_named(ppo_table(variant_entries(study_dir, study)), study)])
+    if fig_dir is not None:
+        series = {}
+        for v in study["variants"]:
+            logs, missing = stage_logs(Path(study_dir) / v["name"])
+            if not logs:
+                section.notes += [f"{v.get('label', v['name'])} — missing: {p}" for p in missing]
+            else:
+                series[v.get("label", v["name"])] = figures.return_series(logs)
+        if series:
+            section.figures.append(figures.returns_figure(series, Path(fig_dir) / "ppo_returns.png"))
+    return section
+
+
+def _episodes_or_note(path: Path, notes: list[str]) -> list[dict] | None:
+    if path.is_file():
+        return read_episode_results(path)
+    notes.append(f"missing: {path}")
+    return None
+
+
+def replay_section(run_dirs: Sequence[Path]) -> Section:
+    """Table 6 from a study dir (its `replay_pair`, else its first two variants) or two run dirs."""
+    run_dirs = [Path(p) for p in run_dirs]
+    if len(run_dirs) == 1 and (run_dirs[0] / "study.json").is_file():
+        study = load_study(run_dirs[0])
+        names = study.get("replay_pair") or [v["name"] for v in study["variants"][:2]]
+        if len(names) != 2:
+            raise DataError(f"{run_dirs[0] / 'study.json'}: need two variants for paired transitions")
+        labels = {v["name"]: v.get("label", v["name"]) for v in study["variants"]}
+        study_name = study["study"]
+        pair = [(run_dirs[0] / n, labels.get(n, n)) for n in names]
+    elif len(run_dirs) == 2:
+        pair = [(d, d.name) for d in run_dirs]
+        study_name = "replay"
+    else:
+        raise UserError("replay report needs one study directory or exactly two run directories (baseline, new)")
+    notes: list[str] = []
+    (base_dir, base_label), (new_dir, new_label) = pair
+    base = _episodes_or_note(base_dir / "eval" / "final" / "episodes.jsonl", notes)
+    new = _episodes_or_note(new_dir / "eval" / "final" / "episodes.jsonl", notes)
+    if base is not None and new is not None:
+        by_split: dict[str, Any] = transitions_by_split(base, new)
+    else:
+        by_split = {s: None for s in (*EVAL_SPLIT_NAMES, "all")}
+    title = f"Paired outcome transitions: {base_label} → {new_label}"
+    table = _named(replay_table(by_split, title, notes), {"study": study_name})
+    return Section(f"Failure replay ({base_dir} → {new_dir})", [table])
+
+
+def training_figures(run_dir: Path, fig_dir: Path) -> Section:
+    """Figures 6, 7 and 9 from a run dir's stage logs, replay pool and dataset manifest."""
+    run_dir, fig_dir = Path(run_dir), Path(fig_dir)
+    section = Section(f"Training ({run_dir})")
+    logs, missing = stage_logs(run_dir)
+    if not logs:
+        section.notes += [f"missing: {p}" for p in missing]
+    else:
+        section.figures.append(figures.failure_events_figure(
+            [r for stage in logs for r in stage], fig_dir / "failure_events.png"))
+    pools = [run_dir / s / "replay_pool.json" for s in reversed(STAGES) if (run_dir / s / "replay_pool.json").is_file()]
+    if pools:
+        section.figures.append(figures.replay_states_figure(_read_json(pools[0]), fig_dir / "replay_pool.png"))
+    else:
+        section.notes.append(f"missing: {run_dir}/stage*/replay_pool.json")
+    manifest = run_dir / "data" / "manifest.json"
+    if manifest.is_file():
+        try:
+            section.figures.append(figures.scene_distribution_figure(_read_json(manifest), fig_dir / "scene_distribution.png"))
+        except (KeyError, TypeError, AttributeError) as exc:
+            raise DataError(f"{manifest}: no per-scene training counts ({exc})") from None
+    else:
+        section.notes.append(f"missing: {manifest}")
+    return section
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{path}: not valid JSON ({exc.msg})") from None
+
+
+def study_sections(study_dir: Path, fig_dir: Path) -> list[Section]:
+    kind = study_kind(load_study(study_dir), study_dir)
+    if kind == "ablations":
+        return [ablations_section(study_dir), replay_section([study_dir])]
+    if kind == "sampling":
+        return [sampling_section(study_dir)]
+    return [ppo_section(study_dir, fig_dir)]
+
+
+def all_sections(run_dirs: Sequence[Path], fig_dir: Path) -> list[Section]:
+    """Everything: per run dir its main tables and training figures, per study its tables."""
+    sections: list[Section] = []
+    prefix_runs = len([d for d in run_dirs if not (Path(d) / "study.json").is_file()]) > 1
+    for d in map(Path, run_dirs):
+        if (d / "study.json").is_file():
+            sections += study_sections(d, fig_dir / d.name)
+            continue
+        sections.append(main_section(d, d.name if prefix_runs else ""))
+        sections.append(training_figures(d, fig_dir / d.name if prefix_runs else fig_dir))
+        studies = d / "studies"
+        for sd in sorted(studies.iterdir()) if studies.is_dir() else []:
+            if (sd / "study.json").is_file():
+                sections += study_sections(sd, fig_dir / sd.name)
+    return sections
+
+
+# -- entry point --------------------------------------------------------------------------
+def report_markdown(sections: Iterable[Section], out_dir: Path) -> str:
+    """report.md: every table in Markdown and every figure by its path relative to out_dir."""
+    lines = ["# RecoverFly report", ""]
+    for s in sections:
+        lines += [f"## {s.heading}", ""]
+        for t in s.tables:
+            lines += [to_markdown(t), ""]
+        for f in s.figures:
+            lines += [f"![{f.stem}]({f.relative_to(out_dir).as_posix()})", ""]
+        lines += [f"- {n}" for n in s.notes]
+        if s.notes:
+            lines.append("")
+    return "\n".join(lines)
+
+
+def report(kind: str, run_dirs: Sequence[Path], out_dir: Path, formats: Sequence[str] = FORMATS,
+           console: Any | None = None) -> list[Path]:
+    """Build one kind of report into `out_dir`; returns every file written.
+
+    `formats` picks the table files (md, tex, csv); `console` (a rich Console) also gets each
+    table printed. `all` additionally writes `report.md` embedding tables and figures.
+    """
+    if kind not in REPORT_KINDS:
+        raise UserError(f"unknown report {kind!r}; choose one of {', '.join(REPORT_KINDS)}")
+    bad = [f for f in formats if f not in FORMATS]
+    if bad:
+        raise UserError(f"unknown table format(s) {', '.join(bad)}; choose from {', '.join(FORMATS)}")
+    run_dirs = [Path(p) for p in run_dirs]
+    if not run_dirs:
+        raise UserError("report needs at least one run or study directory")
+    for d in run_dirs:
+        if not d.is_dir():
+            raise MissingPrerequisite(f"{d}: directory not found")
+    out_dir, fig_dir = Path(out_dir), Path(out_dir) / "figures"
+    if kind == "main":
+        sections = [main_section(d, d.name if len(run_dirs) > 1 else "") for d in run_dirs]
+    elif kind == "ablations":
+        sections = [ablations_section(d) for d in run_dirs]
+    elif kind == "sampling":
+        sections = [sampling_section(d) for d in run_dirs]
+    elif kind == "ppo":
+        sections = [ppo_section(d, fig_dir) for d in run_dirs]
+    elif kind == "replay":
+        sections = [replay_section(run_dirs)]
+    else:
+        sections = all_sections(run_dirs, fig_dir)
+    written: list[Path] = []
+    for s in sections:
+        for t in s.tables:
+            written += write_table(t, out_dir, formats)
+            if console is not None:
+                console.print(to_rich(t))
+        written += s.figures
+        if console is not None:
+            for n in s.notes:
+                console.print(Text(f"note: {n}", style="yellow"))
+    if kind == "all":
+        written.append(atomic_write_text(out_dir / "report.md", report_markdown(sections, out_dir)))
+    return written

@@ -1,0 +1,291 @@
+"""Table models and the builders of the paper's tables from loaded metrics.
+
+A `Table` is plain data (columns with optional grouped headers, rows of `Cell`s carrying a
+value, std, change and bold/underline flags); `report/render.py` turns it into rich, Markdown,
+LaTeX or CSV. Builders never drop a missing or incomplete input: the row stays, its cells show
+"–" and the row's note names what is missing, so nothing is silently averaged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal, Mapping, Sequence
+
+from recoverfly.eval.metrics import EVAL_SPLIT_NAMES
+
+Better = Literal["higher", "lower"]
+SPLIT_LABELS = {"seen": "Seen", "unseen-map": "Unseen Map", "unseen-object": "Unseen Object"}
+SUBSET_LABELS = {"full": "Full", "easy": "Easy", "hard": "Hard"}
+METRIC_BETTER: dict[str, Better] = {"NE": "lower", "SR": "higher", "OSR": "higher", "SPL": "higher"}
+ARROWS = {"lower": "↓", "higher": "↑"}
+
+
+@dataclass(frozen=True)
+class Column:
+    key: str
+    label: str
+    group: str = ""
+    better: Better | None = None
+    decimals: int = 2
+    signed: bool = False
+    align: Literal["left", "center", "right"] = "right"
+
+
+@dataclass
+class Cell:
+    value: float | int | str | bool | None = None
+    std: float | None = None
+    delta: float | None = None
+    bold: bool = False
+    underline: bool = False
+
+
+@dataclass
+class Row:
+    cells: list[Cell]
+    rule_before: bool = False
+    ranked: bool = True
+    note: str | None = None
+
+    @property
+    def label(self) -> str:
+        return str(self.cells[0].value)
+
+
+@dataclass
+class Table:
+    name: str
+    title: str
+    columns: list[Column]
+    rows: list[Row] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    def groups(self) -> list[tuple[str, int, int]]:
+        """Runs of equal consecutive group labels as (label, first column index, span)."""
+        out: list[tuple[str, int, int]] = []
+        for i, col in enumerate(self.columns):
+            if out and out[-1][0] == col.group:
+                label, start, span = out[-1]
+                out[-1] = (label, start, span + 1)
+            else:
+                out.append((col.group, i, 1))
+        return out
+
+    def all_notes(self) -> list[str]:
+        """Row notes (prefixed with the row label) then table notes."""
+        return [f"{r.label} — {r.note}" for r in self.rows if r.note] + list(self.notes)
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One policy or variant: its metrics.json (None when missing) and how to show it."""
+
+    label: str
+    metrics: Mapping[str, Any] | None
+    source: str = ""
+    components: Mapping[str, Any] = field(default_factory=dict)
+    reference: bool = False
+    rule_before: bool = False
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def rank_columns(table: Table) -> Table:
+    """Bold the best and underline the second-best distinct (displayed) value per ranked column.
+
+    Rows with `ranked=False` (reference rows such as the privileged expert) are left out.
+    """
+    for j, col in enumerate(table.columns):
+        if col.better is None:
+            continue
+        values = sorted(
+            {round(float(r.cells[j].value), col.decimals) for r in table.rows
+             if r.ranked and _is_number(r.cells[j].value)},
+            reverse=col.better == "higher",
+        )
+        for r in table.rows:
+            cell = r.cells[j]
+            if not r.ranked or not _is_number(cell.value):
+                continue
+            shown = round(float(cell.value), col.decimals)
+            cell.bold = bool(values) and shown == values[0]
+            cell.underline = len(values) > 1 and shown == values[1]
+    return table
+
+
+def _seed_note(split_block: Mapping[str, Any], expected: Sequence[str]) -> str | None:
+    present = [s for s, v in split_block.get("per_seed", {}).items() if v.get("full", {}).get("n", 0) > 0]
+    lacking = [s for s in expected if s not in present]
+    if lacking:
+        return f"{len(present)} of {len(expected)} seeds (missing seed {', '.join(lacking)})"
+    return None
+
+
+def expected_seeds(entries: Sequence[Entry], split: str) -> list[str]:
+    """Every seed any entry evaluated on `split`: the set a complete row must cover."""
+    seeds: set[str] = set()
+    for e in entries:
+        if e.metrics and split in e.metrics:
+            seeds.update(e.metrics[split].get("per_seed", {}).keys())
+    return sorted(seeds, key=lambda s: (len(s), s))
+
+
+def _split_state(entry: Entry, split: str, seeds: Sequence[str]) -> tuple[Mapping | None, str | None]:
+    """The split's block and a note if the entry is missing, lacks the split or some seeds."""
+    if entry.metrics is None:
+        return None, f"missing: {entry.source}"
+    if split not in entry.metrics:
+        return None, f"no {split} results in {entry.source}"
+    block = entry.metrics[split]
+    return block, _seed_note(block, seeds)
+
+
+def main_table(split: str, entries: Sequence[Entry], seeds: Sequence[str] | None = None) -> Table:
+    """Paper Tables 1-3: policies x Full/Easy/Hard x NE SR OSR SPL, mean ± std over seeds."""
+    columns = [Column("method", "Method", align="left")]
+    for subset, sub_label in SUBSET_LABELS.items():
+        for metric, better in METRIC_BETTER.items():
+            columns.append(Column(f"{subset}.{metric}", f"{metric}{ARROWS[better]}", sub_label, better))
+    seeds = list(seeds) if seeds is not None else expected_seeds(entries, split)
+    table = Table(f"main_{split}", f"Comparison on the Test {SPLIT_LABELS[split]} set", columns)
+    for e in entries:
+        block, note = _split_state(e, split, seeds)
+        cells = [Cell(e.label)]
+        multi = block is not None and len(block.get("per_seed", {})) > 1
+        for subset in SUBSET_LABELS:
+            for metric in METRIC_BETTER:
+                sub = block.get(subset, {}) if block else {}
+                cells.append(Cell(sub.get(metric), sub.get(f"{metric}_std") if multi else None))
+        table.rows.append(Row(cells, e.rule_before, ranked=not e.reference, note=note))
+    table.notes.append(
+        "NE in metres, other metrics in %; mean ± population std over evaluation seeds "
+        f"({', '.join(seeds) or 'none'}). Bold/underline: best/second-best, reference rows excluded."
+    )
+    return rank_columns(table)
+
+
+def full_sr(entry: Entry, split: str, seeds: Sequence[str]) -> tuple[float | None, str | None]:
+    """Mean full-split SR of one entry on one split, and a note when it is missing/incomplete."""
+    block, note = _split_state(entry, split, seeds)
+    return (block.get("full", {}).get("SR") if block else None), note
+
+
+def _sr_columns(group: str = "") -> list[Column]:
+    cols = [Column(s, SPLIT_LABELS[s], group, "higher") for s in EVAL_SPLIT_NAMES]
+    return cols + [Column("avg", "Avg.", group, "higher")]
+
+
+def _sr_row(entry: Entry, seeds: Mapping[str, Sequence[str]], base: list[float | None] | None):
+    """SR cells per split + unweighted Avg. (None unless every split is there), and notes."""
+    values, notes = [], []
+    for split in EVAL_SPLIT_NAMES:
+        value, note = full_sr(entry, split, seeds[split])
+        values.append(value)
+        if note and note not in notes:
+            notes.append(note)
+    values.append(sum(values) / len(values) if all(v is not None for v in values) else None)
+    cells = []
+    for i, v in enumerate(values):
+        delta = None
+        if base is not None and v is not None and base[i] is not None:
+            delta = round(v, 2) - round(base[i], 2)
+        cells.append(Cell(v, delta=delta))
+    return values, cells, ("; ".join(notes) or None)
+
+
+def _seeds_by_split(entries: Sequence[Entry]) -> dict[str, list[str]]:
+    return {s: expected_seeds(entries, s) for s in EVAL_SPLIT_NAMES}
+
+
+COMPONENT_LABELS = {
+    "failure_replay": "Failure Replay",
+    "replay": "Failure Replay",
+    "reference_kl": "KL Regularization",
+    "kl": "KL Regularization",
+    "two_stage_curriculum": "Two-Stage Curriculum",
+    "curriculum": "Two-Stage Curriculum",
+}
+
+
+def component_label(key: str) -> str:
+    return COMPONENT_LABELS.get(key, key.replace("_", " ").title())
+
+
+def ablation_table(init: Entry, variants: Sequence[Entry], components: Sequence[str]) -> Table:
+    """Paper Table 4: the initial policy, then each variant with component checks and SR (+change).
+
+    Ranking covers the variants only; the initial policy row is the reference for the changes.
+    """
+    columns = [Column("id", "ID", align="left")]
+    columns += [Column(f"c.{k}", component_label(k), "Framework Components", align="center") for k in components]
+    columns += _sr_columns("Success Rate (%)")
+    seeds = _seeds_by_split([init, *variants])
+    table = Table("ablations", "Incremental ablation (full-split SR, %)", columns)
+    base, cells, note = _sr_row(init, seeds, None)
+    table.rows.append(Row([Cell(init.label)] + [Cell(None) for _ in components] + cells, ranked=False, note=note))
+    for i, v in enumerate(variants):
+        _, cells, note = _sr_row(v, seeds, base)
+        checks = [Cell(bool(v.components[k]) if k in v.components else None) for k in components]
+        table.rows.append(Row([Cell(v.label)] + checks + cells, rule_before=i == 0, note=note))
+    table.notes.append(f"Parenthesised values: change vs {init.label}; Avg. is the unweighted mean of the splits.")
+    return rank_columns(table)
+
+
+def sampling_table(entries: Sequence[Entry]) -> Table:
+    """Paper Table 5: scene-sampling strategies, full-split SR per split and Avg."""
+    table = Table("sampling", "Scene-sampling strategies (full-split SR, %)",
+                  [Column("strategy", "Sampling Strategy", align="left")] + _sr_columns())
+    seeds = _seeds_by_split(entries)
+    for e in entries:
+        _, cells, note = _sr_row(e, seeds, None)
+        table.rows.append(Row([Cell(e.label)] + cells, note=note))
+    return rank_columns(table)
+
+
+def ppo_table(entries: Sequence[Entry]) -> Table:
+    """Appendix Table 7: full-split SR per split (rows) for each PPO level (columns); higher bold."""
+    columns = [Column("split", "Evaluation Split", align="left")]
+    columns += [Column(f"v{i}", e.label, better="higher") for i, e in enumerate(entries)]
+    table = Table("ppo", "Full-split SR (%) of sequence- vs token-level PPO", columns)
+    seeds = _seeds_by_split(entries)
+    for split in EVAL_SPLIT_NAMES:
+        cells = [Cell(SPLIT_LABELS[split])]
+        for e in entries:
+            value, note = full_sr(e, split, seeds[split])
+            cells.append(Cell(value))
+            if note and f"{e.label} — {note}" not in table.notes:
+                table.notes.append(f"{e.label} — {note}")
+        numbers = [round(float(c.value), 2) for c in cells[1:] if _is_number(c.value)]
+        for c in cells[1:]:
+            c.bold = _is_number(c.value) and round(float(c.value), 2) == max(numbers)
+        table.rows.append(Row(cells))
+    return table
+
+
+def replay_table(by_split: Mapping[str, Mapping[str, Any] | None], title: str, notes: Sequence[str] = ()) -> Table:
+    """Paper Table 6: paired outcome transitions per split and over all splits."""
+    columns = [Column("split", "Evaluation Split", align="left")]
+    g1, g2 = "Paired Outcome Transitions", "Replay Effect"
+    columns += [Column(k, lab, g1, decimals=0) for k, lab in
+                (("SS", "S→S"), ("SF", "S→F"), ("FS", "F→S"), ("FF", "F→F"))]
+    columns += [
+        Column("net", "Net Successes", g2, decimals=0, signed=True),
+        Column("recovery_pct", "Recovery (%)", g2),
+        Column("regression_pct", "Regression (%)", g2),
+        Column("delta_sr_pp", "ΔSR (pp)", g2, signed=True),
+    ]
+    table = Table("replay", title, columns, notes=list(notes))
+    labels = {**SPLIT_LABELS, "all": "All Splits"}
+    for split, label in labels.items():
+        if split not in by_split:
+            continue
+        stats = by_split[split]
+        cells = [Cell(label)] + [Cell(stats.get(c.key) if stats else None) for c in columns[1:]]
+        note = None
+        if stats and (stats.get("unmatched_baseline") or stats.get("unmatched_new")):
+            note = (f"{stats['unmatched_baseline']} baseline and {stats['unmatched_new']} new "
+                    "episode results had no counterpart and were left out")
+        table.rows.append(Row(cells, rule_before=split == "all", note=note))
+    return table

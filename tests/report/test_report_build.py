@@ -1,0 +1,188 @@
+"""End-to-end report building over fixture run and study directories."""
+
+import json
+
+import pytest
+from rich.console import Console
+
+from recoverfly.errors import DataError, MissingPrerequisite, UserError
+from recoverfly.eval.metrics import aggregate
+from recoverfly.report.build import report
+
+SPLIT_FILES = ("test-seen", "test-unseen-map", "test-unseen-object")
+
+
+def episodes(success_pattern, seeds=(1, 42, 12345)):
+    """Results for 4 episodes per split per seed; success_pattern(split_i, ep_i, seed) -> bool."""
+    out = []
+    for si, split in enumerate(SPLIT_FILES):
+        for seed in seeds:
+            for i in range(4):
+                ok = success_pattern(si, i, seed)
+                out.append({"episode_id": f"{split}-{i}", "split": split, "scene": f"s{i % 2}",
+                            "difficulty": "easy" if i < 2 else "hard", "seed": seed, "success": ok,
+                            "oracle_success": ok or i == 3, "ne": 5.0 if ok else 80.0 + i,
+                            "path_length": 150.0, "gt_length": 170.0 + 100 * i, "steps": 40,
+                            "termination": "success" if ok else "collision"})
+    return out
+
+
+def write_eval(run_dir, policy, results, with_metrics=True):
+    d = run_dir / "eval" / policy
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in results))
+    if with_metrics:
+        (d / "metrics.json").write_text(json.dumps(aggregate(results)))
+
+
+def write_stage(run_dir, stage, returns, events, pool=None):
+    d = run_dir / stage
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "log.jsonl").write_text("".join(
+        json.dumps({"update": i, "stage": int(stage[-1]), "mean_return": r, "events": events}) + "\n"
+        for i, r in enumerate(returns)))
+    if pool is not None:
+        (d / "replay_pool.json").write_text(json.dumps({"entries": pool}))
+
+
+@pytest.fixture
+def run_dir(tmp_path):
+    run = tmp_path / "runs" / "tiny"
+    write_eval(run, "expert", episodes(lambda s, i, seed: True))
+    write_eval(run, "random", episodes(lambda s, i, seed: False))
+    write_eval(run, "init", episodes(lambda s, i, seed: i == 0))
+    write_eval(run, "final", episodes(lambda s, i, seed: i < 2 or (i == 2 and seed == 42)))
+    write_stage(run, "stage1", [0.1, 0.2], {"collision": 2, "success": 1})
+    write_stage(run, "stage2", [0.3], {"stuck": 1}, pool=[
+        {"task_id": "t", "scene": "s0", "failure": "stuck", "state": "solved", "attempts": 1}])
+    (run / "data").mkdir()
+    (run / "data" / "manifest.json").write_text(json.dumps(
+        {"counts": {"train_per_scene": {"s0": 30, "s1": 3}}, "scenes": []}))
+    return run
+
+
+def test_main_report_numbers_and_missing_policy_named(run_dir, tmp_path):
+    out = tmp_path / "out"
+    paths = report("main", [run_dir], out, console=Console(record=True, width=300))
+    names = sorted(p.name for p in paths)
+    assert names == sorted(f"main_{s}.{f}" for s in ("seen", "unseen-map", "unseen-object")
+                           for f in ("md", "tex", "csv"))
+    md = (out / "main_seen.md").read_text()
+    # final: SR per seed 50, 75, 50 -> mean 58.33, population std 11.79; init 25 +- 0
+    final = next(l for l in md.splitlines() if l.startswith("| RecoverFly |")).split(" | ")
+    assert final[2] == "**58.33** ± 11.79"
+    init = next(l for l in md.splitlines() if l.startswith("| BC init (AerialVLA analogue) |")).split(" | ")
+    assert init[2] == "<u>25.00</u> ± 0.00"
+    expert = next(l for l in md.splitlines() if l.startswith("| Expert (privileged) |"))
+    assert "100.00 ± 0.00" in expert and "**" not in expert
+    assert f"Fixed Action — missing: {run_dir / 'eval' / 'fixed' / 'metrics.json'}" in md
+
+
+def test_main_report_without_any_eval_raises(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(MissingPrerequisite, match="no evaluation results"):
+        report("main", [tmp_path / "empty"], tmp_path / "out")
+
+
+def make_ablation_study(root):
+    study = root / "abl"
+    variants = [
+        {"name": "id1", "label": "ID 1", "components": {"failure_replay": False, "reference_kl": False}},
+        {"name": "id2", "label": "ID 2", "components": {"failure_replay": True, "reference_kl": False}},
+        {"name": "id3", "label": "ID 3", "components": {"failure_replay": True, "reference_kl": True}},
+    ]
+    study.mkdir(parents=True)
+    (study / "study.json").write_text(json.dumps({"study": "ablations", "variants": variants}))
+    write_eval(study / "init", "init", episodes(lambda s, i, seed: i == 0))
+    # id1: successes on episodes 0, 1; id2: 0 and 2 -> on each split and seed S->S 1, S->F 1, F->S 1, F->F 1
+    write_eval(study / "id1", "final", episodes(lambda s, i, seed: i in (0, 1)))
+    write_eval(study / "id2", "final", episodes(lambda s, i, seed: i in (0, 2)))
+    write_eval(study / "id3", "final", episodes(lambda s, i, seed: True), with_metrics=False)
+    write_stage(study / "id1", "stage1", [0.0, 1.0], {"collision": 1})
+    return study
+
+
+def test_ablation_report_names_missing_variant(tmp_path):
+    study = make_ablation_study(tmp_path)
+    report("ablations", [study], tmp_path / "out", formats=["md"])
+    md = (tmp_path / "out" / "ablations.md").read_text()
+    assert f"ID 3 — missing: {study / 'id3' / 'eval' / 'final' / 'metrics.json'}" in md
+    row = next(l for l in md.splitlines() if l.startswith("| ID 1 |")).split(" | ")
+    assert row[1:3] == ["×", "×"] and row[3] == "**50.00** (+25.00 ↑)"
+    row3 = next(l for l in md.splitlines() if l.startswith("| ID 3 |"))
+    assert row3.count("–") == 4
+    assert not (tmp_path / "out" / "ablations.tex").exists()
+
+
+def test_replay_report_from_study(tmp_path):
+    study = make_ablation_study(tmp_path)
+    report("replay", [study], tmp_path / "out", formats=["md", "csv"])
+    md = (tmp_path / "out" / "ablations_replay.md").read_text()
+    assert "ID 1 → ID 2" in md
+    assert "| Seen | 3 | 3 | 3 | 3 | +0 | 50.00 | 50.00 | +0.00 |" in md
+    assert "| All Splits | 9 | 9 | 9 | 9 | +0 | 50.00 | 50.00 | +0.00 |" in md
+
+
+def test_replay_report_missing_episodes_named(tmp_path, run_dir):
+    other = tmp_path / "other"
+    other.mkdir()
+    report("replay", [run_dir, other], tmp_path / "out", formats=["md"])
+    md = (tmp_path / "out" / "replay.md").read_text()
+    assert f"missing: {other / 'eval' / 'final' / 'episodes.jsonl'}" in md
+    assert "| Seen | – | – |" in md
+
+
+def test_sampling_report_names_fewer_seeds(tmp_path):
+    study = tmp_path / "samp"
+    study.mkdir()
+    (study / "study.json").write_text(json.dumps({"study": "sampling", "variants": [
+        {"name": "uniform", "label": "Uniform Sampling"}, {"name": "two", "label": "Two-Stage Curriculum"}]}))
+    write_eval(study / "uniform", "final", episodes(lambda s, i, seed: i == 0, seeds=(1, 42)))
+    write_eval(study / "two", "final", episodes(lambda s, i, seed: i < 3))
+    report("sampling", [study], tmp_path / "out", formats=["md"])
+    md = (tmp_path / "out" / "sampling.md").read_text()
+    assert "Uniform Sampling — 2 of 3 seeds (missing seed 12345)" in md
+    assert "| Two-Stage Curriculum | **75.00** | **75.00** | **75.00** | **75.00** |" in md
+
+
+def test_all_report_embeds_tables_and_figures(tmp_path, run_dir):
+    make_ablation_study(run_dir / "studies")
+    ppo = run_dir / "studies" / "ppo"
+    ppo.mkdir()
+    (ppo / "study.json").write_text(json.dumps({"study": "ppo", "variants": [
+        {"name": "seq", "label": "Sequence-Level PPO"}, {"name": "tok", "label": "Token-Level PPO"}]}))
+    for name, pat in (("seq", lambda s, i, seed: i == 0), ("tok", lambda s, i, seed: i < 2)):
+        write_eval(ppo / name, "final", episodes(pat))
+        write_stage(ppo / name, "stage1", [0.0, 0.5], {})
+    out = tmp_path / "report"
+    paths = report("all", [run_dir], out)
+    text = (out / "report.md").read_text()
+    for fig in ("figures/failure_events.png", "figures/replay_pool.png", "figures/scene_distribution.png",
+                "figures/ppo/ppo_returns.png"):
+        assert f"]({fig})" in text
+        assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "**Comparison on the Test Seen set**" in text and "**Incremental ablation" in text
+    assert "| Seen | 25.00 | **50.00** |" in text
+    assert "ID 3 — missing:" in text
+    for name in ("main_seen", "ablations", "ablations_replay", "ppo"):
+        assert (out / f"{name}.tex").is_file() and (out / f"{name}.csv").is_file()
+    assert out / "report.md" in paths
+
+
+def test_bad_inputs(tmp_path, run_dir):
+    with pytest.raises(UserError, match="unknown report"):
+        report("nope", [run_dir], tmp_path)
+    with pytest.raises(UserError, match="format"):
+        report("main", [run_dir], tmp_path, formats=["pdf"])
+    with pytest.raises(MissingPrerequisite, match="study.json"):
+        report("ablations", [run_dir], tmp_path)
+    with pytest.raises(MissingPrerequisite, match="not found"):
+        report("main", [tmp_path / "absent"], tmp_path)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "study.json").write_text(json.dumps({"study": "weird", "variants": []}))
+    with pytest.raises(DataError, match="study kind"):
+        report("all", [bad], tmp_path / "o")
+    (run_dir / "eval" / "init" / "metrics.json").write_text("{broken")
+    with pytest.raises(DataError, match="not valid JSON"):
+        report("main", [run_dir], tmp_path / "o2")
