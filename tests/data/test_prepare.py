@@ -1,0 +1,178 @@
+"""prepare-data: long-tail counts, splits, determinism, no-op re-runs and refusing bad files."""
+
+import json
+import os
+
+import pytest
+
+from recoverfly.config import load_config
+from recoverfly.data import prepare as prep
+from recoverfly.data.episodes import SPLITS
+from recoverfly.data.prepare import generate_split, load_dataset, prepare_data, split_counts
+from recoverfly.errors import DataError, MissingPrerequisite
+from recoverfly.sim.objects import TRAIN_CATEGORIES, UNSEEN_CATEGORIES
+
+
+def _cfg(tmp_path, **over):
+    base = {"data.scale": 0.005, "data.city_size_m": 400.0, "data.route_max_m": 320.0, "data.dir": str(tmp_path)}
+    return load_config("tiny", {**base, **over})
+
+
+def test_paper_counts_at_scale_1():
+    cfg = load_config("paper")
+    counts = split_counts(cfg.data)
+    train = list(counts["train"].values())
+    assert sum(train) == 7922
+    assert sum(train[:11]) == 7611 and sum(train[11:]) == 311
+    assert max(train) == 1545 == train[0]
+    assert min(train[11:]) == 17 and max(train[11:]) == 59 and all(c < 100 for c in train[11:])
+    assert train == sorted(train, reverse=True)  # long-tail order
+    assert sum(counts["test-seen"].values()) == 1418
+    assert sum(counts["test-unseen-map"].values()) == 958
+    assert sum(counts["test-unseen-object"].values()) == 629
+    assert set(counts["test-unseen-map"]) == {f"unseen-{j:02d}" for j in range(cfg.data.unseen_map_scenes)}
+    assert not set(counts["test-unseen-map"]) & set(counts["train"])
+    assert set(counts["test-seen"]) == set(counts["train"]) == set(counts["test-unseen-object"])
+
+
+@pytest.mark.parametrize("scale", [0.001, 0.005, 0.05])
+def test_small_scales_keep_every_scene_and_the_shape(scale):
+    cfg = load_config("default", {"data.scale": scale})
+    train = list(split_counts(cfg.data)["train"].values())
+    assert len(train) == 19 and min(train) >= 1
+    assert train == sorted(train, reverse=True)
+    assert train[0] == max(1, round(1545 * scale))
+    for split, total in (("test-seen", 1418), ("test-unseen-map", 958), ("test-unseen-object", 629)):
+        assert sum(split_counts(cfg.data)[split].values()) == max(1, round(total * scale))
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    cfg = _cfg(root / "a")
+    prepare_data(cfg, progress=False)
+    return cfg, root
+
+
+def test_splits_are_disjoint_and_match_the_manifest(built):
+    cfg, _ = built
+    ds = load_dataset(cfg)
+    roles = ds.scene_roles()
+    assert {r.scene for r in ds.split("train")} == {s for s, role in roles.items() if role == "train"}
+    assert all(roles[r.scene] == "train" for r in ds.split("seen") + ds.split("unseen-object"))
+    assert all(roles[r.scene] == "unseen-map" for r in ds.split("unseen-map"))
+    for split in ("train", "test-seen", "test-unseen-map"):
+        for r in ds.split(split):
+            assert r.split == split
+            assert {r.target.category, *(d.category for d in r.distractors)} <= set(TRAIN_CATEGORIES)
+    for r in ds.split("test-unseen-object"):
+        assert r.target.category in UNSEEN_CATEGORIES
+    counts = split_counts(cfg.data)
+    assert ds.scene_counts("train") == counts["train"]
+    m = ds.manifest
+    for split in SPLITS:
+        assert m["splits"][split]["count"] == len(ds.split(split)) == sum(counts[split].values())
+        assert m["splits"][split]["easy"] == ds.difficulty_counts(split)["easy"]
+    assert m["objects"]["unseen_categories"] == list(UNSEEN_CATEGORIES)
+    assert len({r.id for s in SPLITS for r in ds.split(s)}) == sum(len(ds.split(s)) for s in SPLITS)
+
+
+def test_deterministic_byte_identical(built, tmp_path):
+    cfg, root = built
+    other = prepare_data(_cfg(tmp_path / "b"), progress=False)
+    for name in ["manifest.json", *(f"{s}.jsonl" for s in SPLITS)]:
+        assert (root / "a" / name).read_bytes() == (other / name).read_bytes(), name
+    # Another dataset seed gives other episodes.
+    reseeded = generate_split(_cfg(tmp_path / "c", **{"data.seed": 1}), "test-unseen-map")
+    assert reseeded != load_dataset(cfg).split("test-unseen-map")
+
+
+def test_rerun_is_a_noop_and_force_rebuilds(built, monkeypatch):
+    cfg, root = built
+    path = root / "a" / "train.jsonl"
+    before = path.stat().st_mtime_ns
+    calls = []
+    real = prep.generate_split
+    monkeypatch.setattr(prep, "generate_split", lambda *a, **k: calls.append(a[1]) or real(*a, **k))
+    assert prepare_data(cfg, progress=False) == root / "a"
+    assert calls == [] and path.stat().st_mtime_ns == before
+    prepare_data(cfg, force=True, progress=False)
+    assert calls == list(SPLITS)
+    assert path.stat().st_mtime_ns != before
+    assert not [p for p in root.iterdir() if p.name.startswith(".")]  # no temporary leftovers
+    load_dataset(cfg)
+
+
+def test_easy_hard_split_is_about_55_percent():
+    cfg = load_config("default", {"data.scale": 0.05})
+    recs = generate_split(cfg, "test-seen")
+    easy = sum(r.difficulty == "easy" for r in recs)
+    assert len(recs) == 71
+    assert abs(easy / len(recs) - 783 / 1418) < 0.03
+    for r in recs:
+        assert (r.reference_length <= cfg.data.easy_threshold_m) == (r.difficulty == "easy")
+    assert max(r.reference_length for r in recs) > 350 and min(r.reference_length for r in recs) < 120
+
+
+# -- refusing bad inputs -------------------------------------------------------------------
+
+def _copy(built, tmp_path):
+    cfg, root = built
+    dst = tmp_path / "copy"
+    dst.mkdir()
+    for p in (root / "a").iterdir():
+        (dst / p.name).write_bytes(p.read_bytes())
+    return _cfg(dst), dst
+
+
+def test_missing_manifest(tmp_path):
+    with pytest.raises(MissingPrerequisite, match="recoverfly prepare-data"):
+        load_dataset(_cfg(tmp_path / "none"))
+
+
+def test_other_config_refused(built):
+    cfg, root = built
+    other = cfg.with_overrides({"data.seed": 5})
+    with pytest.raises(DataError, match="built with another config"):
+        load_dataset(other)
+    sim_other = cfg.with_overrides({"sim.drone_radius": 0.8})
+    with pytest.raises(DataError, match="built with another config"):
+        load_dataset(sim_other)
+
+
+def test_missing_file_refused(built, tmp_path):
+    cfg, dst = _copy(built, tmp_path)
+    os.remove(dst / "test-seen.jsonl")
+    with pytest.raises(DataError, match=r"test-seen\.jsonl: dataset file is missing"):
+        load_dataset(cfg)
+
+
+def test_truncated_file_refused(built, tmp_path):
+    cfg, dst = _copy(built, tmp_path)
+    path = dst / "train.jsonl"
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DataError, match=r"train\.jsonl: line \d+: (truncated|not valid JSON)"):
+        load_dataset(cfg)
+    # Whole lines cut off: valid JSON but fewer episodes than the manifest lists.
+    lines = data.decode().splitlines(keepends=True)
+    path.write_text("".join(lines[:3]))
+    with pytest.raises(DataError, match=r"train\.jsonl: line 4: truncated"):
+        load_dataset(cfg)
+
+
+def test_hand_edited_file_refused(built, tmp_path):
+    cfg, dst = _copy(built, tmp_path)
+    path = dst / "test-unseen-map.jsonl"
+    lines = path.read_text().splitlines()
+    rec = json.loads(lines[1])
+    rec["reference_length"] = rec["reference_length"] + 1.0  # still a valid record
+    lines[1] = json.dumps(rec, sort_keys=True, separators=(",", ":"))
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"test-unseen-map\.jsonl: line 2: edited"):
+        load_dataset(cfg)
+    rec["difficulty"] = "medium"  # invalid record: the schema error names the field
+    lines[1] = json.dumps(rec, sort_keys=True, separators=(",", ":"))
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"test-unseen-map\.jsonl: line 2: difficulty"):
+        load_dataset(cfg)
