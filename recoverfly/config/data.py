@@ -30,11 +30,27 @@ class DataConfig(Section):
     route_min_m: float = Field(40.0, gt=0)
     route_max_m: float = Field(450.0, gt=0)
     expert_grid_m: float = Field(2.0, gt=0, description="cell size of the expert's planning grid")
+    expert_margin_m: float = Field(1.5, ge=0, description="clearance the expert keeps beyond the drone radius")
+    cruise_altitude_m: tuple[float, float] = Field((12.0, 50.0), description="start/cruise altitude range")
+    land_altitude_m: tuple[float, float] = Field((8.0, 12.0), description="altitude of the expert's LAND")
+    land_offset_m: tuple[float, float] = Field((4.0, 8.0), description="horizontal LAND offset from the target")
+    distractors: tuple[int, int] = Field((2, 4), description="distractor count range per episode")
+    distractor_radius_m: tuple[float, float] = Field((6.0, 25.0), description="distractor distance from the target")
+    # Easy share per split: the paper's test splits (783/1418, 561/958, 209/629); train like test-seen.
+    easy_fraction: tuple[float, float, float, float] = Field(
+        (0.5522, 0.5522, 0.5856, 0.3323), description="easy share of train, test-seen, test-unseen-map, test-unseen-object"
+    )
 
     @model_validator(mode="after")
     def _routes(self) -> "DataConfig":
         if self.route_min_m >= self.route_max_m:
             raise ValueError("route_min_m must be below route_max_m")
+        for name in ("cruise_altitude_m", "land_altitude_m", "land_offset_m", "distractors", "distractor_radius_m"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{name} must be a range 0 <= min <= max, got {lo}, {hi}")
+        if any(not 0 <= f <= 1 for f in self.easy_fraction):
+            raise ValueError("easy_fraction values must lie in [0, 1]")
         return self
 
 
