@@ -39,6 +39,7 @@ POLICY_LABELS = {
     "final": "RecoverFly",
 }
 STAGES = ("stage1", "stage2")
+Seeds = Sequence[int | str] | None  # the evaluation seeds a complete row must cover
 
 
 @dataclass
@@ -120,7 +121,7 @@ def stage_logs(run_dir: Path) -> tuple[list[list[dict]], list[Path]]:
 
 
 # -- builders -----------------------------------------------------------------------------
-def main_section(run_dir: Path, prefix: str = "") -> Section:
+def main_section(run_dir: Path, prefix: str = "", seeds: Seeds = None) -> Section:
     """Tables 1-3 for one run dir: one table per evaluation split present."""
     run_dir = Path(run_dir)
     eval_dir = run_dir / "eval"
@@ -137,7 +138,7 @@ def main_section(run_dir: Path, prefix: str = "") -> Section:
     section = Section(f"Main results ({run_dir})")
     for split in EVAL_SPLIT_NAMES:
         if any(split in e.metrics for e in present):
-            table = main_table(split, entries)
+            table = main_table(split, entries, seeds)
             if prefix:
                 table.name, table.title = f"{prefix}_{table.name}", f"{table.title} ({prefix})"
             section.tables.append(table)
@@ -146,27 +147,27 @@ def main_section(run_dir: Path, prefix: str = "") -> Section:
     return section
 
 
-def ablations_section(study_dir: Path) -> Section:
+def ablations_section(study_dir: Path, seeds: Seeds = None) -> Section:
     study = load_study(study_dir)
     variants = variant_entries(study_dir, study)
     components: list[str] = []
     for v in variants:
         components += [k for k in v.components if k not in components]
-    table = ablation_table(init_entry(study_dir, study), variants, components)
+    table = ablation_table(init_entry(study_dir, study), variants, components, seeds)
     return Section(f"Ablations ({study_dir})", [_named(table, study)])
 
 
-def sampling_section(study_dir: Path) -> Section:
+def sampling_section(study_dir: Path, seeds: Seeds = None) -> Section:
     study = load_study(study_dir)
-    table = sampling_table(variant_entries(study_dir, study))
+    table = sampling_table(variant_entries(study_dir, study), seeds)
     return Section(f"Scene sampling ({study_dir})", [_named(table, study)])
 
 
-def ppo_section(study_dir: Path, fig_dir: Path | None = None) -> Section:
+def ppo_section(study_dir: Path, fig_dir: Path | None = None, seeds: Seeds = None) -> Section:
     """Table 7 and, with `fig_dir`, Figure 8 (average return per step of each variant)."""
     study = load_study(study_dir)
     section = Section(f"Token- vs sequence-level PPO ({study_dir})",
-                      [_named(ppo_table(variant_entries(study_dir, study)), study)])
+                      [_named(ppo_table(variant_entries(study_dir, study), seeds), study)])
     if fig_dir is not None:
         series = {}
         for v in study["variants"]:
@@ -249,29 +250,29 @@ def _read_json(path: Path) -> Any:
         raise DataError(f"{path}: not valid JSON ({exc.msg})") from None
 
 
-def study_sections(study_dir: Path, fig_dir: Path) -> list[Section]:
+def study_sections(study_dir: Path, fig_dir: Path, seeds: Seeds = None) -> list[Section]:
     kind = study_kind(load_study(study_dir), study_dir)
     if kind == "ablations":
-        return [ablations_section(study_dir), replay_section([study_dir])]
+        return [ablations_section(study_dir, seeds), replay_section([study_dir])]
     if kind == "sampling":
-        return [sampling_section(study_dir)]
-    return [ppo_section(study_dir, fig_dir)]
+        return [sampling_section(study_dir, seeds)]
+    return [ppo_section(study_dir, fig_dir, seeds)]
 
 
-def all_sections(run_dirs: Sequence[Path], fig_dir: Path) -> list[Section]:
+def all_sections(run_dirs: Sequence[Path], fig_dir: Path, seeds: Seeds = None) -> list[Section]:
     """Everything: per run dir its main tables and training figures, per study its tables."""
     sections: list[Section] = []
     prefix_runs = len([d for d in run_dirs if not (Path(d) / "study.json").is_file()]) > 1
     for d in map(Path, run_dirs):
         if (d / "study.json").is_file():
-            sections += study_sections(d, fig_dir / d.name)
+            sections += study_sections(d, fig_dir / d.name, seeds)
             continue
-        sections.append(main_section(d, d.name if prefix_runs else ""))
+        sections.append(main_section(d, d.name if prefix_runs else "", seeds))
         sections.append(training_figures(d, fig_dir / d.name if prefix_runs else fig_dir))
         studies = d / "studies"
         for sd in sorted(studies.iterdir()) if studies.is_dir() else []:
             if (sd / "study.json").is_file():
-                sections += study_sections(sd, fig_dir / sd.name)
+                sections += study_sections(sd, fig_dir / sd.name, seeds)
     return sections
 
 
@@ -291,37 +292,43 @@ def report_markdown(sections: Iterable[Section], out_dir: Path) -> str:
     return "\n".join(lines)
 
 
-def report(kind: str, run_dirs: Sequence[Path], out_dir: Path, formats: Sequence[str] = FORMATS,
-           console: Any | None = None) -> list[Path]:
-    """Build one kind of report into `out_dir`; returns every file written.
-
-    `formats` picks the table files (md, tex, csv); `console` (a rich Console) also gets each
-    table printed. `all` additionally writes `report.md` embedding tables and figures.
-    """
+def build_sections(kind: str, run_dirs: Sequence[Path], out_dir: Path, seeds: Seeds = None) -> list[Section]:
+    """The tables, figures (written under `out_dir/figures`) and notes of one report kind."""
     if kind not in REPORT_KINDS:
         raise UserError(f"unknown report {kind!r}; choose one of {', '.join(REPORT_KINDS)}")
-    bad = [f for f in formats if f not in FORMATS]
-    if bad:
-        raise UserError(f"unknown table format(s) {', '.join(bad)}; choose from {', '.join(FORMATS)}")
     run_dirs = [Path(p) for p in run_dirs]
     if not run_dirs:
         raise UserError("report needs at least one run or study directory")
     for d in run_dirs:
         if not d.is_dir():
             raise MissingPrerequisite(f"{d}: directory not found")
-    out_dir, fig_dir = Path(out_dir), Path(out_dir) / "figures"
+    fig_dir = Path(out_dir) / "figures"
     if kind == "main":
-        sections = [main_section(d, d.name if len(run_dirs) > 1 else "") for d in run_dirs]
-    elif kind == "ablations":
-        sections = [ablations_section(d) for d in run_dirs]
-    elif kind == "sampling":
-        sections = [sampling_section(d) for d in run_dirs]
-    elif kind == "ppo":
-        sections = [ppo_section(d, fig_dir) for d in run_dirs]
-    elif kind == "replay":
-        sections = [replay_section(run_dirs)]
-    else:
-        sections = all_sections(run_dirs, fig_dir)
+        return [main_section(d, d.name if len(run_dirs) > 1 else "", seeds) for d in run_dirs]
+    if kind == "ablations":
+        return [ablations_section(d, seeds) for d in run_dirs]
+    if kind == "sampling":
+        return [sampling_section(d, seeds) for d in run_dirs]
+    if kind == "ppo":
+        return [ppo_section(d, fig_dir, seeds) for d in run_dirs]
+    if kind == "replay":
+        return [replay_section(run_dirs)]
+    return all_sections(run_dirs, fig_dir, seeds)
+
+
+def report(kind: str, run_dirs: Sequence[Path], out_dir: Path, formats: Sequence[str] = FORMATS,
+           console: Any | None = None, seeds: Seeds = None) -> list[Path]:
+    """Build one kind of report into `out_dir`; returns every file written.
+
+    `formats` picks the table files (md, tex, csv); `console` (a rich Console) also gets each
+    table printed; `seeds` (e.g. cfg.eval.seeds) are the seeds every row must cover, default
+    every seed any row has. `all` additionally writes `report.md` embedding tables and figures.
+    """
+    bad = [f for f in formats if f not in FORMATS]
+    if bad:
+        raise UserError(f"unknown table format(s) {', '.join(bad)}; choose from {', '.join(FORMATS)}")
+    out_dir = Path(out_dir)
+    sections = build_sections(kind, run_dirs, out_dir, seeds)
     written: list[Path] = []
     for s in sections:
         for t in s.tables:

@@ -148,7 +148,7 @@ def main_table(split: str, entries: Sequence[Entry], seeds: Sequence[str] | None
     for subset, sub_label in SUBSET_LABELS.items():
         for metric, better in METRIC_BETTER.items():
             columns.append(Column(f"{subset}.{metric}", f"{metric}{ARROWS[better]}", sub_label, better))
-    seeds = list(seeds) if seeds is not None else expected_seeds(entries, split)
+    seeds = [str(x) for x in seeds] if seeds is not None else expected_seeds(entries, split)
     table = Table(f"main_{split}", f"Comparison on the Test {SPLIT_LABELS[split]} set", columns)
     for e in entries:
         block, note = _split_state(e, split, seeds)
@@ -195,7 +195,10 @@ def _sr_row(entry: Entry, seeds: Mapping[str, Sequence[str]], base: list[float |
     return values, cells, ("; ".join(notes) or None)
 
 
-def _seeds_by_split(entries: Sequence[Entry]) -> dict[str, list[str]]:
+def _seeds_by_split(entries: Sequence[Entry], seeds: Sequence[str] | None) -> dict[str, list[str]]:
+    """The seeds every row must cover: the given ones, else all seeds any entry evaluated."""
+    if seeds is not None:
+        return {s: [str(x) for x in seeds] for s in EVAL_SPLIT_NAMES}
     return {s: expected_seeds(entries, s) for s in EVAL_SPLIT_NAMES}
 
 
@@ -213,7 +216,8 @@ def component_label(key: str) -> str:
     return COMPONENT_LABELS.get(key, key.replace("_", " ").title())
 
 
-def ablation_table(init: Entry, variants: Sequence[Entry], components: Sequence[str]) -> Table:
+def ablation_table(init: Entry, variants: Sequence[Entry], components: Sequence[str],
+                   seeds: Sequence[str] | None = None) -> Table:
     """Paper Table 4: the initial policy, then each variant with component checks and SR (+change).
 
     Ranking covers the variants only; the initial policy row is the reference for the changes.
@@ -221,7 +225,7 @@ def ablation_table(init: Entry, variants: Sequence[Entry], components: Sequence[
     columns = [Column("id", "ID", align="left")]
     columns += [Column(f"c.{k}", component_label(k), "Framework Components", align="center") for k in components]
     columns += _sr_columns("Success Rate (%)")
-    seeds = _seeds_by_split([init, *variants])
+    seeds = _seeds_by_split([init, *variants], seeds)
     table = Table("ablations", "Incremental ablation (full-split SR, %)", columns)
     base, cells, note = _sr_row(init, seeds, None)
     table.rows.append(Row([Cell(init.label)] + [Cell(None) for _ in components] + cells, ranked=False, note=note))
@@ -233,23 +237,23 @@ def ablation_table(init: Entry, variants: Sequence[Entry], components: Sequence[
     return rank_columns(table)
 
 
-def sampling_table(entries: Sequence[Entry]) -> Table:
+def sampling_table(entries: Sequence[Entry], seeds: Sequence[str] | None = None) -> Table:
     """Paper Table 5: scene-sampling strategies, full-split SR per split and Avg."""
     table = Table("sampling", "Scene-sampling strategies (full-split SR, %)",
                   [Column("strategy", "Sampling Strategy", align="left")] + _sr_columns())
-    seeds = _seeds_by_split(entries)
+    seeds = _seeds_by_split(entries, seeds)
     for e in entries:
         _, cells, note = _sr_row(e, seeds, None)
         table.rows.append(Row([Cell(e.label)] + cells, note=note))
     return rank_columns(table)
 
 
-def ppo_table(entries: Sequence[Entry]) -> Table:
+def ppo_table(entries: Sequence[Entry], seeds: Sequence[str] | None = None) -> Table:
     """Appendix Table 7: full-split SR per split (rows) for each PPO level (columns); higher bold."""
     columns = [Column("split", "Evaluation Split", align="left")]
     columns += [Column(f"v{i}", e.label, better="higher") for i, e in enumerate(entries)]
     table = Table("ppo", "Full-split SR (%) of sequence- vs token-level PPO", columns)
-    seeds = _seeds_by_split(entries)
+    seeds = _seeds_by_split(entries, seeds)
     for split in EVAL_SPLIT_NAMES:
         cells = [Cell(SPLIT_LABELS[split])]
         for e in entries:

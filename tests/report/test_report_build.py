@@ -186,3 +186,14 @@ def test_bad_inputs(tmp_path, run_dir):
     (run_dir / "eval" / "init" / "metrics.json").write_text("{broken")
     with pytest.raises(DataError, match="not valid JSON"):
         report("main", [run_dir], tmp_path / "o2")
+
+
+def test_configured_seeds_flag_a_run_with_fewer(tmp_path):
+    run = tmp_path / "run"
+    write_eval(run, "final", episodes(lambda s, i, seed: i == 0, seeds=(1,)))
+    report("main", [run], tmp_path / "a", formats=["md"])
+    assert "seeds (missing" not in (tmp_path / "a" / "main_seen.md").read_text()   # nothing to compare
+    report("main", [run], tmp_path / "b", formats=["md"], seeds=[1, 42, 12345])
+    md = (tmp_path / "b" / "main_seen.md").read_text()
+    assert "RecoverFly — 1 of 3 seeds (missing seed 42, 12345)" in md
+    assert "| RecoverFly | **62.75** | **25.00** |" in md      # one seed: no ± shown
