@@ -126,16 +126,15 @@ class PolicyAgent:
 CHECKPOINT_ORDER = ("stage2", "stage1", "init")
 
 
-def is_checkpoint(path: Path) -> bool:
-    return (Path(path) / "policy.json").is_file()
-
-
 def newest_checkpoint(cfg: RecoverflyConfig) -> Path:
     """The newest of RUN_DIR/stage2, stage1, init."""
+    from recoverfly.rl.trainer import resolve_checkpoint
+
     for name in CHECKPOINT_ORDER:
-        path = cfg.run_dir / name
-        if is_checkpoint(path):
-            return path
+        try:
+            return resolve_checkpoint(cfg.run_dir / name, "")
+        except MissingPrerequisite:
+            continue
     raise MissingPrerequisite(
         f"no policy checkpoint in {cfg.run_dir} (looked for stage2, stage1, init): run `recoverfly pretrain` first"
     )
@@ -150,8 +149,11 @@ def make_agent(cfg: RecoverflyConfig, policy: str | None) -> Agent:
     if policy == "fixed":
         return FixedAgent(cfg)
     if policy is None:
-        return PolicyAgent(cfg, newest_checkpoint(cfg))
+        checkpoint = newest_checkpoint(cfg)
+        return PolicyAgent(cfg, checkpoint, name=checkpoint.parent.name if checkpoint.name == "policy" else None)
+    from recoverfly.rl.trainer import resolve_checkpoint
+
     path = Path(policy)
     if not path.exists():
         raise UserError(f"--policy {policy!r}: not a baseline ({', '.join(BASELINES)}) nor an existing checkpoint directory")
-    return PolicyAgent(cfg, path)
+    return PolicyAgent(cfg, resolve_checkpoint(path, "recoverfly pretrain"), name=path.name)

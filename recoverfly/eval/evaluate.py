@@ -145,8 +145,15 @@ class _progress:
 
 
 def _show(metrics: dict, name: str) -> None:
+    """Paper Table 1 layout per split, then the count of each termination event."""
     from rich.console import Console
 
-    from recoverfly.report.build import metrics_table
+    from recoverfly.report.render import to_rich
+    from recoverfly.report.tables import Entry, main_table
 
-    Console().print(metrics_table(metrics, name))
+    console = Console()
+    entry = Entry(name, metrics)
+    for split in metrics:
+        console.print(to_rich(main_table(split, [entry])))
+        events = ", ".join(f"{k} {v}" for k, v in sorted(metrics[split].get("terminations", {}).items()))
+        console.print(f"  terminations ({split}): {events}")

@@ -86,7 +86,7 @@ def run_jobs(
 
     factory = env_factory or VectorEnv
     played = 0
-    venv = factory(cfg, num_envs=n, num_workers=cfg.eval.num_workers if num_workers is None else num_workers,
+    venv = factory(cfg, num_envs=n, num_workers=cfg.run.num_workers if num_workers is None else num_workers,
                    episode_source=source)
     with venv:
         finished: dict[int, Job | None] = {}

@@ -1,0 +1,115 @@
+"""Whole studies: `recoverfly pipeline`, `recoverfly study` and `recoverfly report`.
+
+Every step is skipped when its output exists with the same config hash (each command checks
+its own), so an interrupted pipeline resumes and a changed config re-runs only what depends
+on it.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import yaml
+
+from recoverfly.config import PRESETS_DIR, RecoverflyConfig
+from recoverfly.errors import ConfigError, MissingPrerequisite, UserError
+
+STUDIES_DIR = PRESETS_DIR / "studies"
+BASELINES = ("expert", "random", "fixed")
+
+
+def evaluate_fresh(cfg: RecoverflyConfig, policy: str, out: Path) -> dict:
+    """Evaluate, replacing results that another config or policy left in `out`."""
+    from recoverfly.eval.evaluate import evaluate
+
+    try:
+        return evaluate(cfg, policy=policy, out=out, show=False).metrics
+    except UserError as exc:
+        if "holds results of another evaluation" not in str(exc):
+            raise
+        shutil.rmtree(out)
+        return evaluate(cfg, policy=policy, out=out, show=False).metrics
+
+
+def train_stages(cfg: RecoverflyConfig, run_dir: Path, init: Path) -> Path:
+    """Stage 1 (and stage 2 unless the config is single-stage); returns the final stage dir."""
+    from recoverfly.rl.trainer import train_stage
+
+    final = train_stage(cfg, 1, init=init, out=run_dir / "stage1", resume=True, restart_stale=True)
+    if cfg.curriculum.stage2 is not None:
+        final = train_stage(cfg, 2, init=final, out=run_dir / "stage2", resume=True, restart_stale=True)
+    return final
+
+
+def run_pipeline(cfg: RecoverflyConfig) -> Path:
+    """prepare-data -> pretrain -> train 1 -> train 2 -> evaluate (5 policies) -> report."""
+    from recoverfly.data.prepare import prepare_data
+    from recoverfly.rl.bc import pretrain
+
+    run_dir = cfg.run_dir
+    prepare_data(cfg)
+    init = pretrain(cfg, resume=True, restart_stale=True)
+    final = train_stages(cfg, run_dir, init)
+    for name in BASELINES:
+        evaluate_fresh(cfg, name, run_dir / "eval" / name)
+    evaluate_fresh(cfg, str(init), run_dir / "eval" / "init")
+    evaluate_fresh(cfg, str(final), run_dir / "eval" / "final")
+    build_report(cfg, "all", [run_dir], run_dir / "report")
+    return run_dir / "report" / "report.md"
+
+
+def load_study(name: str) -> dict:
+    path = STUDIES_DIR / f"{name}.yaml"
+    if not path.is_file():
+        names = sorted(p.stem for p in STUDIES_DIR.glob("*.yaml"))
+        raise ConfigError(f"--study {name!r}: unknown study; studies: {', '.join(names)}")
+    return yaml.safe_load(path.read_text())
+
+
+def run_study(cfg: RecoverflyConfig, study: str) -> Path:
+    """Every variant of a study from the run's shared dataset and initial policy."""
+    from recoverfly.data.prepare import prepare_data
+    from recoverfly.rl.bc import pretrain
+
+    spec = load_study(study)
+    prepare_data(cfg)
+    init = pretrain(cfg, resume=True, restart_stale=True)
+    study_dir = cfg.run_dir / "studies" / study
+    study_dir.mkdir(parents=True, exist_ok=True)
+    evaluate_fresh(cfg, str(init), study_dir / "init" / "eval" / "init")
+    for variant in spec["variants"]:
+        vdir = study_dir / variant["name"]
+        vcfg = cfg.with_overrides({**variant["set"], "run.dir": str(vdir), "data.dir": str(cfg.data_dir)})
+        final = train_stages(vcfg, vdir, init)
+        evaluate_fresh(vcfg, str(final), vdir / "eval" / "final")
+    tmp = study_dir / "study.json.tmp"
+    tmp.write_text(json.dumps({"study": study, "variants": [
+        {k: v[k] for k in ("name", "label", "components")} for v in spec["variants"]]}, indent=2))
+    tmp.replace(study_dir / "study.json")
+    build_report(cfg, study, [study_dir], study_dir / "report")
+    return study_dir
+
+
+REPORT_KINDS = ("main", "ablations", "sampling", "replay", "ppo", "all")
+
+
+def build_report(cfg: RecoverflyConfig, kind: str, run_dirs: list[Path], out: Path | None) -> list[Path]:
+    """Write the report; with no run directories, read the preset's default locations."""
+    from recoverfly.report.build import report
+
+    if kind not in REPORT_KINDS:
+        raise UserError(f"report {kind!r}: allowed kinds are {', '.join(REPORT_KINDS)}")
+    if not run_dirs:
+        if kind in ("ablations", "sampling", "ppo"):
+            run_dirs = [cfg.run_dir / "studies" / kind]
+        elif kind == "replay":
+            run_dirs = [cfg.run_dir / "studies" / "ablations"]
+        else:
+            run_dirs = [cfg.run_dir]
+    for d in run_dirs:
+        if not Path(d).is_dir():
+            hint = f"recoverfly study --study {kind}" if kind in ("ablations", "sampling", "ppo") else "recoverfly pipeline"
+            raise MissingPrerequisite(f"{d} does not exist: run `{hint}` first")
+    return report(kind, [Path(d) for d in run_dirs], Path(out) if out else cfg.run_dir / "report")

@@ -1,0 +1,244 @@
+"""`recoverfly pretrain`: behaviour cloning of the expert -> the initial policy (AerialVLA analogue).
+
+The simulator renders the front and down views at every state of the expert's replayed
+trajectory; the policy learns the expert's action tokens by cross-entropy over the grammar-
+valid tokens (the same log-prob function RL uses). Optional corrective augmentation (the
+TravelUAV-DA analogue) adds perturbed states labelled with the command that steers back onto
+the reference path.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from recoverfly.config import RecoverflyConfig
+from recoverfly.errors import UserError
+from recoverfly.rl.loop import STATE_FILE, TrainLoop, seed_everything, write_json
+from recoverfly.rl.rollout import policy_obs
+
+DIRECTION_PHRASES = ("straight ahead", "forward-right", "to your right", "to your right rear",
+                     "forward-left", "to your left", "to your left rear", "")
+
+
+def tokenizer_corpus(cfg: RecoverflyConfig, train_episodes) -> list[str]:
+    """Prompt texts the tokenizer is trained on: train instructions, direction phrases, and the
+    object catalogue's words (the world's vocabulary, as a pretrained LM would know it)."""
+    from recoverfly.sim.objects import COLOURS, SIZES, TRAIN_CATEGORIES, UNSEEN_CATEGORIES
+    from recoverfly.sim.prompt import format_prompt
+
+    texts = [format_prompt(d, ep.instruction, cfg.prompt) for ep in train_episodes for d in DIRECTION_PHRASES[:1]]
+    texts += [format_prompt(d, "", cfg.prompt) for d in DIRECTION_PHRASES]
+    words = list(TRAIN_CATEGORIES) + list(UNSEEN_CATEGORIES) + list(COLOURS) + list(SIZES)
+    texts += [" ".join(words), "Action:"]
+    return texts
+
+
+def build_initial_policy(cfg: RecoverflyConfig, train_episodes):
+    from recoverfly.policy.actions import ActionGrammar
+    from recoverfly.policy.model import VlaPolicy
+    from recoverfly.policy.tokenizer import bind_grammar, build_tokenizer
+
+    grammar = ActionGrammar(cfg.sim.actions)
+    tokenizer = build_tokenizer(tokenizer_corpus(cfg, train_episodes), grammar, cfg.policy.backbone.vocab_size)
+    return VlaPolicy(cfg.policy, tokenizer, bind_grammar(grammar, tokenizer))
+
+
+def _recovery_command(ep, k: int, pose, cfg: RecoverflyConfig) -> tuple[float, float, float]:
+    """From a perturbed pose, head for the reference point two steps ahead."""
+    path = np.asarray(ep.reference_path)
+    target = path[min(k + 2, len(path) - 1)]
+    x, y, z, yaw = pose
+    heading = math.atan2(target[1] - y, target[0] - x)
+    dpsi = (heading - yaw + math.pi) % (2 * math.pi) - math.pi
+    a = cfg.sim.actions
+    dx = float(np.clip(math.hypot(target[0] - x, target[1] - y), *a.forward))
+    dz = float(np.clip(target[2] - z, *a.vertical))
+    return dx, dz, float(np.clip(dpsi, *a.yaw))
+
+
+def render_demonstrations(cfg: RecoverflyConfig, episodes, grammar, pad_id: int, rng: np.random.Generator,
+                          env=None, progress=None) -> list[tuple[dict, list[int], list[bool]]]:
+    """(observation, expert tokens, decision mask) for every expert state (+ augmented states)."""
+    from recoverfly.data.episodes import Pose
+    from recoverfly.sim.env import UavVlnEnv
+
+    env = env or UavVlnEnv(cfg)
+    aug_env = None
+    samples = []
+    for ep in episodes:
+        obs, info = env.reset(options={"episode": ep})
+        for k, (dx, dz, dpsi, land) in enumerate(ep.expert_actions):
+            tokens, mask = grammar.encode_padded((dx, dz, dpsi), bool(land), pad_id)
+            samples.append((policy_obs(obs), tokens, mask))
+            if cfg.bc.augment and not land and rng.random() < cfg.bc.augment_fraction:
+                pose = tuple(float(v) for v in obs["pose"])
+                offset = rng.uniform(-2.0, 2.0, size=2)
+                yaw = pose[3] + rng.choice([-1, 1]) * rng.uniform(math.radians(15), math.radians(45))
+                start = Pose(x=pose[0] + offset[0], y=pose[1] + offset[1], z=pose[2], yaw=yaw)
+                aug_env = aug_env or UavVlnEnv(cfg)  # a second world keeps the expert's trajectory intact
+                aug_obs, _ = aug_env.reset(options={"episode": ep.model_copy(update={"start": start})})
+                cmd = _recovery_command(ep, k, (start.x, start.y, start.z, start.yaw), cfg)
+                a_tokens, a_mask = grammar.encode_padded(cmd, False, pad_id)
+                samples.append((policy_obs(aug_obs), a_tokens, a_mask))
+            if land:
+                break
+            obs, _, terminated, truncated, info = env.step(
+                {"command": np.array([dx, dz, dpsi], np.float32), "land": int(land), "invalid": 0})
+            if terminated or truncated:
+                break
+        if progress:
+            progress()
+    env.close()
+    if aug_env is not None:
+        aug_env.close()
+    return samples
+
+
+def _batches(n: int, batch_size: int, gen: torch.Generator):
+    order = torch.randperm(n, generator=gen).tolist()
+    for i in range(0, n, batch_size):
+        yield order[i:i + batch_size]
+
+
+def _bc_step(policy, samples, idx, grad: bool):
+    """Cross-entropy over the valid decision tokens and token accuracy on one batch."""
+    from recoverfly.policy.decode import evaluate_actions
+    from recoverfly.policy.inputs import build_inputs
+
+    inputs = build_inputs(policy, [samples[i][0] for i in idx])
+    tokens = torch.tensor([samples[i][1] for i in idx], dtype=torch.long)
+    mask = torch.tensor([samples[i][2] for i in idx], dtype=torch.bool)
+    with torch.set_grad_enabled(grad):
+        out = evaluate_actions(policy, inputs, tokens, mask, temperature=1.0)
+    loss = -(out.logprobs * mask).sum() / mask.sum().clamp(min=1)
+    index = policy.grammar.action_index(tokens)  # vocabulary ids -> action-vocabulary index
+    pred = out.log_dists.argmax(-1)
+    acc = ((pred == index) & mask).sum().float() / mask.sum().clamp(min=1)
+    return loss, float(acc)
+
+
+def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = False, progress: bool = True,
+             restart_stale: bool = False) -> Path:
+    """Behaviour-clone the expert; returns the directory holding `policy/` and the BC log."""
+    from recoverfly.data.prepare import load_dataset
+    from recoverfly.policy.checkpoint import save_policy
+    from recoverfly.policy.model import enable_lora, merge_lora
+    from recoverfly.rl.trainer import META_FILE, POLICY_DIR, is_complete, state_meta
+
+    out = Path(out) if out else cfg.run_dir / "init"
+    meta = {"stage": 0, "config": cfg.section_hash("run", "data", "sim", "events", "prompt", "policy", "bc")}
+    if is_complete(out, meta):
+        return out
+    if restart_stale and state_meta(out) not in (None, meta):
+        (out / STATE_FILE).unlink()
+    if cfg.run.threads:
+        torch.set_num_threads(cfg.run.threads)
+    seed_everything(cfg.run.seed)
+    dataset = load_dataset(cfg)
+    train_eps = dataset.split("train")
+    if cfg.bc.max_episodes:
+        train_eps = train_eps[: cfg.bc.max_episodes]
+    rng = np.random.default_rng(cfg.run.seed)
+    n_val = int(round(len(train_eps) * cfg.bc.val_fraction)) if len(train_eps) > 1 else 0
+    order = rng.permutation(len(train_eps))
+    val_eps = [train_eps[i] for i in order[:n_val]]
+    fit_eps = [train_eps[i] for i in order[n_val:]]
+
+    policy = build_initial_policy(cfg, dataset.split("train"))
+    if cfg.bc.train == "lora":
+        enable_lora(policy, cfg.policy.lora)
+    grammar, pad_id = policy.grammar, policy.tokenizer.pad_token_id
+    out.mkdir(parents=True, exist_ok=True)
+
+    with _Progress(progress) as bar:
+        task = bar.add("render demonstrations", len(fit_eps) + len(val_eps))
+        fit = render_demonstrations(cfg, fit_eps, grammar, pad_id, rng, progress=lambda: bar.advance(task))
+        val = render_demonstrations(cfg, val_eps, grammar, pad_id, np.random.default_rng(cfg.run.seed + 1),
+                                    progress=lambda: bar.advance(task))
+        if not fit:
+            raise UserError("no expert demonstrations to clone: the train split is empty")
+        steps_per_epoch = math.ceil(len(fit) / cfg.bc.batch_size)
+        value_ids = {id(p) for p in policy.value_head.parameters()}
+        params = [p for p in policy.parameters() if p.requires_grad and id(p) not in value_ids]
+        loop = TrainLoop(policy, out, {"policy": params, "value": []}, {"policy": cfg.bc.lr, "value": 0.0},
+                         cfg.bc.weight_decay, cfg.bc.grad_clip, cfg.bc.warmup_steps,
+                         cfg.bc.epochs * steps_per_epoch, cfg.bc.schedule_decay)
+        gen = torch.Generator().manual_seed(cfg.run.seed)
+        start_epoch = 0
+        if loop.has_state():
+            if not resume:
+                raise UserError(f"{out} holds an interrupted pretrain: pass --resume to continue it, or delete it")
+            if state_meta(out) != meta:
+                raise UserError(f"{out}: the interrupted pretrain used another config; delete it to restart")
+            extra = loop.load_state()
+            start_epoch = extra["epoch"]
+            gen.set_state(extra["gen"])
+        else:
+            loop._truncate_log(0)
+        train_task = bar.add("behaviour cloning", cfg.bc.epochs * steps_per_epoch, start_epoch * steps_per_epoch)
+        for epoch in range(start_epoch, cfg.bc.epochs):
+            t0, losses, accs = time.perf_counter(), [], []
+            for idx in _batches(len(fit), cfg.bc.batch_size, gen):
+                loss, acc = _bc_step(policy, fit, idx, grad=True)
+                grad_norm = loop.step(loss)
+                loop.schedule_step()
+                losses.append(float(loss))
+                accs.append(acc)
+                bar.advance(train_task, info=f"loss {losses[-1]:.3f} acc {acc:.2f}")
+            val_loss, val_acc = _evaluate(policy, val, cfg.bc.batch_size)
+            record = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "token_acc": float(np.mean(accs)),
+                      "val_loss": val_loss, "val_token_acc": val_acc, "grad_norm": grad_norm,
+                      "samples": len(fit), "steps_per_s": len(losses) / (time.perf_counter() - t0), **loop.lrs()}
+            loop.log(record)
+            loop.save_state({"epoch": epoch + 1, "gen": gen.get_state(), "meta": meta})
+    if policy.has_adapter:
+        merge_lora(policy)
+    save_policy(policy, out / POLICY_DIR, extra={"stage": 0})
+    write_json(out / META_FILE, {**meta, "complete": True})
+    return out
+
+
+@torch.no_grad()
+def _evaluate(policy, samples, batch_size: int) -> tuple[float | None, float | None]:
+    if not samples:
+        return None, None
+    losses, accs, sizes = [], [], []
+    for i in range(0, len(samples), batch_size):
+        idx = list(range(i, min(i + batch_size, len(samples))))
+        loss, acc = _bc_step(policy, samples, idx, grad=False)
+        losses.append(float(loss))
+        accs.append(acc)
+        sizes.append(len(idx))
+    return float(np.average(losses, weights=sizes)), float(np.average(accs, weights=sizes))
+
+
+class _Progress:
+    """Rich progress bars (silent when disabled)."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+            self._p = Progress("{task.description}", BarColumn(), MofNCompleteColumn(), "{task.fields[info]}",
+                               TimeRemainingColumn())
+            self._p.__enter__()
+        return self
+
+    def add(self, name: str, total: int, completed: int = 0):
+        return self._p.add_task(name, total=total, completed=completed, info="") if self.enabled else None
+
+    def advance(self, task, info: str | None = None) -> None:
+        if self.enabled:
+            self._p.update(task, advance=1, **({"info": info} if info else {}))
+
+    def __exit__(self, *exc) -> None:
+        if self.enabled:
+            self._p.__exit__(*exc)

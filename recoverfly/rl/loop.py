@@ -1,0 +1,145 @@
+"""The training machinery shared by behaviour cloning and both RL stages.
+
+Optimiser (AdamW, separate policy / value-head learning rates), warm-up + cosine schedule,
+gradient clipping with a NaN/Inf guard, all-reduce under torchrun, a JSONL log, and atomic
+resume checkpoints holding everything that changes: trainable weights, optimiser, scheduler,
+RNG states and whatever the caller adds (replay pool, sampler state).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from recoverfly.errors import UserError
+from recoverfly.rl.distributed import DistContext
+
+STATE_FILE = "train_state.pt"
+LOG_FILE = "log.jsonl"
+
+
+class TrainingDiverged(UserError):
+    """A loss or gradient became NaN/Inf; the last good checkpoint is kept."""
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+class TrainLoop:
+    def __init__(self, module: torch.nn.Module, out_dir: Path, groups: dict[str, list], lrs: dict[str, float],
+                 weight_decay: float, grad_clip: float, warmup: int, total_steps: int, decay: float,
+                 dist: DistContext | None = None) -> None:
+        from recoverfly.rl.optim import build_optimizer
+        from recoverfly.rl.schedule import lr_lambda
+
+        self.module = module
+        self.out_dir = Path(out_dir)
+        self.dist = dist or DistContext()
+        self.grad_clip = grad_clip
+        self.params = [p for ps in groups.values() for p in ps]
+        self.optimizer = build_optimizer(groups, lrs.get("policy", 0.0), lrs.get("value", 0.0), weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda step: lr_lambda(step, total_steps, warmup, decay)
+        )
+        self.log_lines = 0
+
+    # -- one optimiser step -------------------------------------------------------------
+    def step(self, loss: torch.Tensor) -> float:
+        """backward -> all-reduce -> clip (NaN/Inf guard) -> step; returns the pre-clip grad norm."""
+        from recoverfly.rl.optim import NonFiniteError, clip_and_check
+
+        if not torch.isfinite(loss):
+            raise TrainingDiverged(f"loss became {float(loss)}; stopped before the update, last checkpoint kept")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.dist.all_reduce_grads(self.params)
+        try:
+            norm = clip_and_check(self.params, self.grad_clip)
+        except NonFiniteError as exc:
+            self.optimizer.zero_grad(set_to_none=True)
+            raise TrainingDiverged(f"{exc}; stopped before the update, last checkpoint kept") from None
+        self.optimizer.step()
+        return float(norm)
+
+    def schedule_step(self) -> None:
+        self.scheduler.step()
+
+    def lrs(self) -> dict[str, float]:
+        return {f"lr_{g.get('name', i)}": g["lr"] for i, g in enumerate(self.optimizer.param_groups)}
+
+    # -- log ----------------------------------------------------------------------------
+    def log(self, record: dict) -> None:
+        if not self.dist.is_main:
+            return
+        with (self.out_dir / LOG_FILE).open("a") as fh:
+            fh.write(json.dumps(record, sort_keys=True) + "\n")
+        self.log_lines += 1
+
+    def _truncate_log(self, lines: int) -> None:
+        path = self.out_dir / LOG_FILE
+        kept = path.read_text().splitlines(keepends=True)[:lines] if path.is_file() else []
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("".join(kept))
+        os.replace(tmp, path)
+        self.log_lines = len(kept)
+
+    # -- checkpoints --------------------------------------------------------------------
+    def trainable_state(self) -> dict[str, torch.Tensor]:
+        return {n: p.detach().clone() for n, p in self.module.named_parameters() if p.requires_grad}
+
+    def save_state(self, extra: dict) -> None:
+        """Atomically write everything needed to continue exactly from here."""
+        if not self.dist.is_main:
+            return
+        state = {
+            "weights": self.trainable_state(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "python_rng": random.getstate(),
+            "numpy_rng": np.random.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "log_lines": self.log_lines,
+            "extra": extra,
+        }
+        path = self.out_dir / STATE_FILE
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+
+    def has_state(self) -> bool:
+        return (self.out_dir / STATE_FILE).is_file()
+
+    def load_state(self) -> dict:
+        path = self.out_dir / STATE_FILE
+        try:
+            state = torch.load(path, weights_only=False)
+        except Exception as exc:  # a torn or foreign file
+            raise UserError(f"{path}: cannot read the resume checkpoint ({exc.__class__.__name__}); delete it to restart") from None
+        params = dict(self.module.named_parameters())
+        missing = [n for n in state["weights"] if n not in params]
+        if missing:
+            raise UserError(f"{path}: resume checkpoint does not match this model (unknown weight {missing[0]!r})")
+        with torch.no_grad():
+            for name, value in state["weights"].items():
+                params[name].copy_(value)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        random.setstate(state["python_rng"])
+        np.random.set_state(state["numpy_rng"])
+        torch.set_rng_state(state["torch_rng"])
+        self._truncate_log(state["log_lines"])
+        return state["extra"]
+
+
+def write_json(path: Path, data) -> None:
+    tmp = Path(path).with_name(Path(path).name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True))
+    os.replace(tmp, path)

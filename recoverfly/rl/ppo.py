@@ -1,0 +1,87 @@
+"""One PPO update over a rollout: eq. 7, L = -J_token + c_v L_V + beta L_KL.
+
+Log-probs, values and the reference distributions are recomputed with the policy's one
+teacher-forced function (`evaluate_actions`), the same numerics as the behaviour pass, so the
+ratio is exactly 1 before the first step. Health metrics are means over all minibatches.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from typing import Callable
+
+import torch
+
+from recoverfly.config import RecoverflyConfig
+from recoverfly.rl.rollout import Rollout
+
+
+def stack_field(transitions, name: str) -> torch.Tensor:
+    return torch.stack([getattr(t, name) for t in transitions])
+
+
+def ppo_update(
+    policy,
+    rollout: Rollout,
+    cfg: RecoverflyConfig,
+    optimizer_step: Callable[[torch.Tensor], float],
+    generator: torch.Generator,
+    reference: Callable | None = None,
+) -> dict[str, float]:
+    """Run `cfg.ppo.update_epochs` passes of minibatch updates; returns averaged health metrics.
+
+    `optimizer_step(loss) -> grad_norm` does backward, all-reduce, clipping and the step.
+    `reference(inputs, tokens, mask) -> log_dists` gives the frozen reference's distributions.
+    """
+    from recoverfly.policy.decode import evaluate_actions
+    from recoverfly.policy.inputs import build_inputs
+    from recoverfly.rl.losses import clipped_value_loss, exact_kl, explained_variance, ppo_policy_loss
+
+    p = cfg.ppo
+    trs = rollout.transitions
+    n = len(trs)
+    tokens, masks, old_logp = stack_field(trs, "tokens"), stack_field(trs, "mask"), stack_field(trs, "logprobs")
+    old_values = torch.tensor([t.value for t in trs], dtype=torch.float32)
+    advantages, returns = rollout.advantages, rollout.returns
+    if p.normalize_advantages and n > 1:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    sums: dict[str, float] = defaultdict(float)
+    count = 0
+    policy.eval()  # gradients still flow; dropout stays off so the ratio starts at exactly 1
+    for _ in range(p.update_epochs):
+        order = torch.randperm(n, generator=generator)
+        for start in range(0, n, p.minibatch):
+            idx = order[start:start + p.minibatch]
+            inputs = build_inputs(policy, [trs[i].obs for i in idx.tolist()])
+            out = evaluate_actions(policy, inputs, tokens[idx], masks[idx], temperature=p.temperature)
+            policy_loss, stats = ppo_policy_loss(p.level, out.logprobs, old_logp[idx], advantages[idx], masks[idx], p.clip)
+            value_loss = clipped_value_loss(out.values, old_values[idx], returns[idx], p.value_clip)
+            if reference is not None:
+                with torch.no_grad():
+                    ref_dists = reference(inputs, tokens[idx], masks[idx])
+                kl = exact_kl(out.log_dists, ref_dists, masks[idx])
+            else:
+                kl = torch.zeros(())
+            loss = policy_loss + p.value_coef * value_loss
+            if cfg.kl.enabled and reference is not None:
+                loss = loss + cfg.kl.beta * kl
+            grad_norm = optimizer_step(loss)
+            valid = masks[idx]
+            entropy = (out.entropy * valid).sum() / valid.sum().clamp(min=1)
+            for key, value in {
+                "loss": float(loss), "policy_loss": float(policy_loss), "value_loss": float(value_loss),
+                "kl_ref": float(kl), "entropy": float(entropy), "grad_norm": grad_norm,
+                "approx_kl": stats["approx_kl"], "clip_frac": stats["clip_frac"],
+            }.items():
+                sums[key] += value
+            sums["ratio_min"] = min(sums.get("ratio_min", float("inf")), stats["ratio_min"])
+            sums["ratio_max"] = max(sums.get("ratio_max", float("-inf")), stats["ratio_max"])
+            count += 1
+    metrics = {k: (v if k in ("ratio_min", "ratio_max") else v / max(count, 1)) for k, v in sums.items()}
+    metrics["explained_variance"] = explained_variance(old_values, returns)
+    metrics["adv_mean"] = float(rollout.advantages.mean())
+    metrics["adv_std"] = float(rollout.advantages.std()) if n > 1 else 0.0
+    metrics["minibatches"] = count
+    metrics["transitions"] = n
+    return metrics
+

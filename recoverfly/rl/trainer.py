@@ -1,0 +1,330 @@
+"""`recoverfly train --stage 1|2`: RecoverFly RL post-training of one curriculum stage.
+
+Stage 1 starts from the behaviour-cloned policy (`init/`), samples scenes with the stage-1
+sampler (empirical by default) and seeds the failure pool with the initial policy's failures
+(the paper's cold start). Stage 2 starts from the merged stage-1 policy, which becomes its KL
+reference, carries the failure pool over and samples with the stage-2 sampler (quota).
+
+With LoRA (the paper's setting) a fresh zero-initialised adapter is trained over the frozen
+start policy, so the adapter-disabled model *is* the reference and the KL is 0 at the start.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from recoverfly.config import RecoverflyConfig
+from recoverfly.errors import MissingPrerequisite, UserError
+from recoverfly.rl.distributed import init_distributed
+from recoverfly.rl.loop import LOG_FILE, STATE_FILE, TrainLoop, seed_everything, write_json
+from recoverfly.rl.rollout import Collector, event_counts, mean_or_zero
+
+POLICY_DIR = "policy"
+META_FILE = "train_meta.json"
+POOL_FILE = "replay_pool.json"
+
+
+def resolve_checkpoint(path: Path, command: str) -> Path:
+    """A stage directory (holding `policy/`) or a policy directory itself."""
+    path = Path(path)
+    for candidate in (path / POLICY_DIR, path):
+        if is_checkpoint(candidate):
+            return candidate
+    raise MissingPrerequisite(f"no policy checkpoint at {path}: run `{command}` first")
+
+
+def is_checkpoint(path: Path) -> bool:
+    from recoverfly.policy.checkpoint import FILES
+
+    path = Path(path)
+    return (path / "manifest.json").is_file() and all((path / f).exists() for f in FILES)
+
+
+def stage_dirs(cfg: RecoverflyConfig, stage: int, init: Path | None, out: Path | None) -> tuple[Path, Path]:
+    default_init = cfg.run_dir / ("init" if stage == 1 else "stage1")
+    return Path(init) if init else default_init, Path(out) if out else cfg.run_dir / f"stage{stage}"
+
+
+def stage_hash(cfg: RecoverflyConfig) -> str:
+    return cfg.section_hash("run", "data", "sim", "events", "reward", "prompt", "policy", "ppo", "replay", "curriculum", "kl")
+
+
+def is_complete(out: Path, meta: dict) -> bool:
+    import json
+
+    path = Path(out) / META_FILE
+    if not path.is_file() or not (Path(out) / POLICY_DIR).is_dir():
+        return False
+    done = json.loads(path.read_text())
+    return done.get("complete") is True and all(done.get(k) == v for k, v in meta.items())
+
+
+def fingerprint(checkpoint: Path) -> str | None:
+    """The config hash the checkpoint's stage was trained with (stale-output detection)."""
+    import json
+
+    for d in (Path(checkpoint), Path(checkpoint).parent):
+        if (d / META_FILE).is_file():
+            return json.loads((d / META_FILE).read_text()).get("config")
+    return None
+
+
+def state_meta(out: Path) -> dict | None:
+    """The meta of an interrupted run in `out`, or None."""
+    path = Path(out) / STATE_FILE
+    if not path.is_file():
+        return None
+    try:
+        return torch.load(path, weights_only=False)["extra"]["meta"]
+    except Exception:
+        return {"unreadable": True}
+
+
+class TaskSource:
+    """Fresh tasks from the scene sampler, replays from the failure pool, mixed at ratio eta."""
+
+    def __init__(self, cfg: RecoverflyConfig, episodes: dict, sampler, pool, rng: np.random.Generator) -> None:
+        from recoverfly.rl.replay import EpisodeMixer
+
+        self.episodes, self.sampler, self.pool, self.rng = episodes, sampler, pool, rng
+        self.mixer = EpisodeMixer(cfg.replay.eta if cfg.replay.enabled else 0.0)
+        self.fresh = 0
+        self.replays = 0
+
+    def next_fresh(self):
+        self.fresh += 1
+        return self.episodes[self.sampler.next(self.rng)], False
+
+    def __call__(self):
+        if self.mixer.next(self.pool.has_active()) == "replay":
+            self.replays += 1
+            return self.episodes[self.pool.sample(1, self.rng)[0]], True
+        return self.next_fresh()
+
+    def state_dict(self) -> dict:
+        return {"sampler": self.sampler.state_dict(), "mixer": self.mixer.state_dict(),
+                "rng": self.rng.bit_generator.state, "fresh": self.fresh, "replays": self.replays}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.sampler.load_state_dict(state["sampler"])
+        self.mixer.load_state_dict(state["mixer"])
+        self.rng.bit_generator.state = state["rng"]
+        self.fresh, self.replays = state["fresh"], state["replays"]
+
+
+def update_pool(pool, outcomes) -> None:
+    """Failed fresh tasks enter (or re-enter) the pool; replays are solved or count an attempt."""
+    for o in outcomes:
+        failure = None if o.success else o.termination
+        if o.replay:
+            if o.task_id in pool:
+                pool.record_replay(o.task_id, o.success, failure)
+        else:
+            pool.record_fresh(o.task_id, o.scene, o.success, failure)
+
+
+def make_sampler_for(cfg: RecoverflyConfig, name: str, train_episodes):
+    from recoverfly.rl.curriculum import make_sampler
+
+    by_scene: dict[str, list[str]] = {}
+    for ep in train_episodes:
+        by_scene.setdefault(ep.scene, []).append(ep.id)
+    return make_sampler(name, by_scene, quota=cfg.curriculum.quota, rare_threshold=cfg.curriculum.rare_threshold)
+
+
+def reference_fn(policy, cfg: RecoverflyConfig):
+    """The frozen reference's log-distributions over the valid action tokens."""
+    from recoverfly.policy.decode import evaluate_actions
+
+    if cfg.ppo.finetune == "lora":
+        def ref(inputs, tokens, mask):
+            with policy.reference_mode():
+                return evaluate_actions(policy, inputs, tokens, mask, temperature=cfg.ppo.temperature).log_dists
+        return ref
+    frozen = copy.deepcopy(policy).eval()
+    for p in frozen.parameters():
+        p.requires_grad_(False)
+    return lambda inputs, tokens, mask: evaluate_actions(frozen, inputs, tokens, mask, temperature=cfg.ppo.temperature).log_dists
+
+
+def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out: Path | None = None,
+                resume: bool = False, stop_after: int | None = None, progress: bool = True, venv_factory=None,
+                restart_stale: bool = False) -> Path:
+    """Train one stage; returns the stage directory (holding `policy/`, log.jsonl, replay_pool.json)."""
+    from recoverfly.data.prepare import load_dataset
+    from recoverfly.policy.checkpoint import load_policy, save_policy
+    from recoverfly.policy.model import enable_lora, merge_lora
+    from recoverfly.rl.ppo import ppo_update
+    from recoverfly.rl.replay import FailurePool
+    from recoverfly.sim.vector import VectorEnv
+
+    sampler_name = cfg.curriculum.stage1 if stage == 1 else cfg.curriculum.stage2
+    if sampler_name is None:
+        raise UserError("curriculum.stage2 is null: this config trains a single stage (run `train --stage 1` only)")
+    init_dir, out = stage_dirs(cfg, stage, init, out)
+    start = resolve_checkpoint(init_dir, "recoverfly pretrain" if stage == 1 else "recoverfly train --stage 1")
+    meta = {"stage": stage, "init": str(start.resolve()), "init_config": fingerprint(start), "config": stage_hash(cfg)}
+    if is_complete(out, meta):
+        return out
+    if restart_stale and state_meta(out) not in (None, meta):
+        for name in (STATE_FILE, LOG_FILE, POOL_FILE, META_FILE):
+            (out / name).unlink(missing_ok=True)
+    dist = init_distributed(cfg.run.device)
+    if cfg.run.threads:
+        torch.set_num_threads(cfg.run.threads)
+    out.mkdir(parents=True, exist_ok=True)
+    seed = cfg.run.seed + 1000 * stage + dist.rank
+    seed_everything(seed)
+    dataset = load_dataset(cfg)
+    train_eps = dataset.split("train")
+    episodes = {ep.id: ep for ep in train_eps}
+
+    policy = load_policy(start, cfg)
+    if cfg.ppo.finetune == "lora":
+        enable_lora(policy, cfg.policy.lora)
+    else:
+        for p in policy.parameters():
+            p.requires_grad_(True)
+    reference = reference_fn(policy, cfg)
+    value_params = list(policy.value_head.parameters())
+    value_ids = {id(p) for p in value_params}
+    policy_params = [p for p in policy.parameters() if p.requires_grad and id(p) not in value_ids]
+    loop = TrainLoop(policy, out, {"policy": policy_params, "value": value_params},
+                     {"policy": cfg.ppo.policy_lr, "value": cfg.ppo.value_lr}, cfg.ppo.weight_decay,
+                     cfg.ppo.grad_clip, cfg.ppo.warmup_steps, cfg.ppo.rollout_epochs, cfg.ppo.schedule_decay, dist)
+
+    pool = FailurePool(max_attempts=cfg.replay.max_attempts)
+    if stage == 2 and (init_dir / POOL_FILE).is_file():
+        pool = FailurePool.load(init_dir / POOL_FILE, max_attempts=cfg.replay.max_attempts)
+    source = TaskSource(cfg, episodes, make_sampler_for(cfg, sampler_name, train_eps), pool, np.random.default_rng(seed))
+    torch_gen = torch.Generator().manual_seed(seed)
+    factory = venv_factory or (lambda num_envs, episode_source: VectorEnv(
+        cfg, num_envs=num_envs, num_workers=cfg.run.num_workers, episode_source=episode_source))
+    collector = Collector(policy, factory, cfg.ppo.num_envs, cfg.ppo.temperature, torch_gen)
+
+    start_epoch = 0
+    if loop.has_state():
+        if not resume:
+            raise UserError(f"{out} holds an interrupted run: pass --resume to continue it, or delete the directory")
+        extra = loop.load_state()
+        if extra["meta"] != meta:
+            raise UserError(f"{out}: the interrupted run used another config or init policy; delete it to restart")
+        start_epoch = extra["epoch"]
+        source.load_state_dict(extra["source"])
+        pool = FailurePool.from_json(extra["pool"], max_attempts=cfg.replay.max_attempts)
+        source.pool = pool
+        torch_gen.set_state(extra["torch_gen"])
+    elif stage == 1 and cfg.replay.enabled and cfg.replay.seed_episodes > 0:
+        _seed_pool(cfg, collector, source, pool, dist)
+    if start_epoch == 0 and not loop.has_state():
+        loop._truncate_log(0)
+
+    display = _Display(progress and dist.is_main, cfg.ppo.rollout_epochs, start_epoch, stage)
+    with display:
+        for epoch in range(start_epoch, cfg.ppo.rollout_epochs):
+            t0 = time.perf_counter()
+            rollout = collector.collect(source, max(1, cfg.ppo.global_batch // dist.world_size),
+                                        cfg.ppo.gamma, cfg.ppo.lam, on_step=display.steps)
+            t_roll = time.perf_counter() - t0
+            outcomes = [o for part in dist.gather(rollout.outcomes) for o in part]
+            update_pool(pool, outcomes)
+            _even_out(rollout, dist)
+            metrics = ppo_update(policy, rollout, cfg, loop.step, torch_gen, reference)
+            lrs = loop.lrs()
+            loop.schedule_step()
+            record = {
+                "update": epoch + 1, "stage": stage, "env_steps": len(rollout.transitions) * dist.world_size,
+                "episodes": len(outcomes), "mean_return": mean_or_zero(o.ret for o in outcomes),
+                "success_rate": mean_or_zero(o.success for o in outcomes),
+                "replay_success_rate": mean_or_zero(o.success for o in outcomes if o.replay),
+                "replay_share": mean_or_zero(o.replay for o in outcomes),
+                "events": event_counts(outcomes), "invalid_actions": rollout.invalid_actions,
+                "replay": pool.counts(), "scene_mix": _scene_mix(outcomes),
+                "fresh_tasks": source.fresh, "replayed_tasks": source.replays,
+                "budget_share": (source.fresh + source.replays) * dist.world_size / max(1, len(train_eps)),
+                "rollout_s": round(t_roll, 3), "update_s": round(time.perf_counter() - t0 - t_roll, 3),
+                **metrics, **lrs,
+            }
+            loop.log(record)
+            loop.save_state({"epoch": epoch + 1, "meta": meta, "source": source.state_dict(), "pool": pool.to_json(),
+                             "torch_gen": torch_gen.get_state()})
+            display.update(record)
+            if stop_after is not None and epoch + 1 >= stop_after and epoch + 1 < cfg.ppo.rollout_epochs:
+                collector.close()
+                return out
+    collector.close()
+    if dist.is_main:
+        pool.save(out / POOL_FILE)
+        final = merge_lora(policy) if policy.has_adapter else policy
+        save_policy(final, out / POLICY_DIR, extra={"stage": stage, "init": str(start)})
+        write_json(out / META_FILE, {**meta, "complete": True})
+    dist.barrier()
+    return out
+
+
+def _seed_pool(cfg: RecoverflyConfig, collector: Collector, source: TaskSource, pool, dist) -> None:
+    """Cold start: the initial policy's failures on fresh training tasks seed the pool."""
+    remaining = cfg.replay.seed_episodes // dist.world_size
+    count = {"n": 0}
+
+    def seed_task():
+        if count["n"] >= remaining:
+            return None
+        count["n"] += 1
+        return source.next_fresh()
+
+    rollout = collector.collect(seed_task, min_transitions=10**9, gamma=cfg.ppo.gamma, lam=cfg.ppo.lam)
+    outcomes = [o for part in dist.gather(rollout.outcomes) for o in part]
+    update_pool(pool, outcomes)
+    source.fresh = 0  # seeding is not part of the training budget
+
+
+def _even_out(rollout, dist) -> None:
+    """Under torchrun every rank must take the same number of optimiser steps."""
+    if not dist.enabled:
+        return
+    n = min(dist.gather(len(rollout.transitions)))
+    rollout.transitions = rollout.transitions[:n]
+    rollout.advantages, rollout.returns = rollout.advantages[:n], rollout.returns[:n]
+
+
+def _scene_mix(outcomes) -> dict[str, int]:
+    mix: dict[str, int] = {}
+    for o in outcomes:
+        mix[o.scene] = mix.get(o.scene, 0) + 1
+    return dict(sorted(mix.items()))
+
+
+class _Display:
+    """Rich live progress: epochs, env steps, success rate and return of the last update."""
+
+    def __init__(self, enabled: bool, total: int, done: int, stage: int) -> None:
+        self.enabled, self.total, self.done, self.stage = enabled, total, done, stage
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+            self._p = Progress(f"[bold]stage {self.stage}", BarColumn(), MofNCompleteColumn(), "{task.fields[info]}",
+                               TimeElapsedColumn())
+            self._p.__enter__()
+            self._task = self._p.add_task("train", total=self.total, completed=self.done, info="")
+        return self
+
+    def steps(self, n: int) -> None:
+        pass
+
+    def update(self, record: dict) -> None:
+        if self.enabled:
+            info = (f"SR {100 * record['success_rate']:.0f}%  return {record['mean_return']:+.2f}  "
+                    f"kl_ref {record.get('kl_ref', 0):.4f}  pool {record['replay']}")
+            self._p.update(self._task, advance=1, info=info)
+
+    def __exit__(self, *exc) -> None:
+        if self.enabled:
+            self._p.__exit__(*exc)
