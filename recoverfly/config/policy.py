@@ -36,10 +36,16 @@ class LoraConfig(Section):
 
 
 class PolicyConfig(Section):
+    """The textual VLA: visual tokens + prompt -> grammar-constrained action tokens, + a value head."""
+
     backbone: BackboneConfig = BackboneConfig()
     vision: VisionConfig = VisionConfig()
     lora: LoraConfig = LoraConfig()
     value_hidden: int = Field(64, ge=1)
+    value_detach: bool = Field(
+        True, description="value head reads a detached hidden state, so the value loss never moves the policy"
+    )
+    attn_implementation: Literal["sdpa", "eager"] = Field("sdpa", description="attention kernel of a built backbone")
 
 
 class BCConfig(Section):

@@ -1,0 +1,204 @@
+"""Batched, KV-cached, grammar-constrained decoding and THE one action log-prob function.
+
+Every action probability (sampling, behaviour log-probs, PPO update, entropy, exact KL) goes
+through `masked_log_probs`: fp32 logits over the action vocabulary, divided by the
+temperature, non-grammatical entries filled with `finfo.min` (not -inf, so entropies never
+hit 0 * -inf), log-softmax. All forwards run with the module in eval mode (dropout off,
+LoRA dropout included).
+
+Sequence layout: `[visual tokens][left padding][BOS prompt Action:][action tokens]`. The
+padding of the text sits after the visual tokens, but it is masked out and position ids are
+derived from the attention mask (cumsum - 1, as `generate()` does), so every row sees exactly
+the sequence `[visual][BOS prompt Action:]...` at positions 0, 1, 2, ... whatever its
+batch-mates' lengths.
+
+Decode steps: one prefill over visual + prompt, then the bins at positions 0..2 and LAND|EOS
+at position 3, one cached forward each. Position 4 (EOS after LAND) is forced, so it needs no
+forward; its log-prob is 0 and it is outside the decision mask.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from transformers import DynamicCache, LogitsProcessor, LogitsProcessorList
+
+from recoverfly.policy.actions import K_MAX, ActionGrammar
+from recoverfly.policy.inputs import PolicyInputs
+from recoverfly.policy.model import VlaPolicy
+
+NEG = torch.finfo(torch.float32).min
+N_DECISIONS = 4
+
+
+@dataclass
+class ActOutput:
+    tokens: torch.LongTensor  # [B, K] vocabulary ids, pad beyond the realised length
+    mask: torch.BoolTensor  # [B, K] decision positions (0..3)
+    logprobs: torch.Tensor  # [B, K] behaviour log-probs, 0 where mask is False
+    values: torch.Tensor  # [B]
+    actions: list[dict[str, Any]]  # env actions
+
+
+@dataclass
+class EvalOutput:
+    logprobs: torch.Tensor  # [B, K], 0 where mask is False
+    entropy: torch.Tensor  # [B, K] over the allowed tokens, 0 where mask is False
+    values: torch.Tensor  # [B]
+    log_dists: torch.Tensor  # [B, K, A] log-probs over the action vocabulary (NEG off-grammar)
+    allowed: torch.BoolTensor  # [B, K, A] grammar-allowed entries of log_dists
+
+
+def masked_log_probs(logits: torch.Tensor, allowed: torch.Tensor, temperature: float) -> torch.Tensor:
+    """THE log-prob function: fp32 log-softmax of logits/temperature over the allowed entries."""
+    if temperature <= 0:
+        raise ValueError(f"temperature must be positive, got {temperature}")
+    z = logits.float() / temperature
+    return torch.log_softmax(z.masked_fill(~allowed, NEG), dim=-1)
+
+
+def masked_entropy(logp: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    """Entropy over the allowed entries only (uniform over n allowed -> log n)."""
+    return -(logp.exp() * logp).masked_fill(~allowed, 0.0).sum(-1)
+
+
+@contextlib.contextmanager
+def eval_mode(module: torch.nn.Module) -> Iterator[None]:
+    """Dropout off for the duration, then the previous mode back."""
+    was = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was)
+
+
+def position_ids_from_mask(mask: torch.Tensor) -> torch.Tensor:
+    return (mask.long().cumsum(-1) - 1).masked_fill(mask == 0, 0)
+
+
+def prefix_embeddings(policy: VlaPolicy, inputs: PolicyInputs) -> tuple[torch.Tensor, torch.Tensor]:
+    """[visual][padded prompt] embeddings and their attention mask."""
+    vis = policy.vision(inputs.pixels)
+    txt = policy.embed_tokens(inputs.input_ids)
+    ones = torch.ones(vis.shape[:2], dtype=inputs.attention_mask.dtype, device=vis.device)
+    return torch.cat([vis.to(txt.dtype), txt], 1), torch.cat([ones, inputs.attention_mask], 1)
+
+
+def _forced_tail(batch: int, grammar: ActionGrammar, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Position 4's distribution: EOS with probability 1."""
+    allowed = torch.zeros(batch, 1, grammar.num_actions, dtype=torch.bool, device=device)
+    allowed[..., grammar.num_actions - 1] = True
+    logp = torch.full(allowed.shape, NEG, device=device).masked_fill(allowed, 0.0)
+    return logp, allowed
+
+
+def _finish(policy: VlaPolicy, tokens: torch.Tensor) -> torch.Tensor:
+    """Write the forced EOS after LAND (position 4); other rows keep pad there."""
+    g = policy.grammar
+    tokens[:, 4] = torch.where(tokens[:, 3] == g.land_id, torch.full_like(tokens[:, 4], g.eos_id), tokens[:, 4])
+    return tokens
+
+
+@torch.no_grad()
+def act(policy: VlaPolicy, inputs: PolicyInputs, greedy: bool = False, temperature: float = 1.0,
+        generator: torch.Generator | None = None) -> ActOutput:
+    """One policy step for a batch: prefill with KV cache, then the action tokens under the grammar."""
+    with eval_mode(policy):
+        embeds, mask = prefix_embeddings(policy, inputs)
+        b = embeds.shape[0]
+        pos = position_ids_from_mask(mask)
+        cache = DynamicCache(config=policy.backbone.config)
+        decoder = policy.decoder()
+        h = decoder(inputs_embeds=embeds, attention_mask=mask, position_ids=pos, cache=cache,
+                    use_cache=True).last_hidden_state[:, -1]
+        values = policy.value(h)
+        next_pos = pos[:, -1:] + 1
+        tokens = torch.full((b, K_MAX), policy.tokenizer.pad_token_id, dtype=torch.long, device=embeds.device)
+        logps = torch.zeros(b, K_MAX, device=embeds.device)
+        for k in range(N_DECISIONS):
+            logp = masked_log_probs(policy.action_logits(h), policy.position_masks[k].expand(b, -1), temperature)
+            if greedy:
+                a = logp.argmax(-1)
+            else:
+                a = torch.multinomial(logp.exp(), 1, generator=generator).squeeze(-1)
+            logps[:, k] = logp.gather(1, a[:, None]).squeeze(1)
+            tokens[:, k] = policy.action_ids[a]
+            if k < N_DECISIONS - 1:
+                mask = torch.cat([mask, torch.ones_like(mask[:, :1])], 1)
+                h = decoder(inputs_embeds=policy.embed_tokens(tokens[:, k : k + 1]), attention_mask=mask,
+                            position_ids=next_pos, cache=cache, use_cache=True).last_hidden_state[:, -1]
+                next_pos = next_pos + 1
+        tokens = _finish(policy, tokens)
+        dmask = torch.zeros(b, K_MAX, dtype=torch.bool, device=embeds.device)
+        dmask[:, :N_DECISIONS] = True
+        actions = [policy.grammar.decode(row) for row in tokens.cpu()]
+    return ActOutput(tokens, dmask, logps, values, actions)
+
+
+def evaluate_actions(policy: VlaPolicy, inputs: PolicyInputs, tokens: torch.Tensor, mask: torch.Tensor,
+                     temperature: float = 1.0) -> EvalOutput:
+    """Teacher-forced log-probs, entropies, values and full action distributions (with grad)."""
+    g = policy.grammar
+    with eval_mode(policy):
+        embeds, am = prefix_embeddings(policy, inputs)
+        b = embeds.shape[0]
+        seq = torch.cat([embeds, policy.embed_tokens(tokens[:, : N_DECISIONS - 1])], 1)
+        am = torch.cat([am, torch.ones(b, N_DECISIONS - 1, dtype=am.dtype, device=am.device)], 1)
+        hidden = policy.decoder()(inputs_embeds=seq, attention_mask=am, position_ids=position_ids_from_mask(am),
+                                  use_cache=False).last_hidden_state[:, -N_DECISIONS:]
+        values = policy.value(hidden[:, 0])
+        allowed = policy.position_masks[:N_DECISIONS].unsqueeze(0).expand(b, -1, -1)
+        logp = masked_log_probs(policy.action_logits(hidden), allowed, temperature)
+        tail_logp, tail_allowed = _forced_tail(b, g, embeds.device)
+        log_dists = torch.cat([logp, tail_logp], 1)
+        allowed = torch.cat([allowed, tail_allowed], 1)
+        idx = g.action_index(tokens)
+        ok = (idx >= 0) & allowed.gather(2, idx.clamp(min=0).unsqueeze(-1)).squeeze(-1)
+        if bool((mask & ~ok).any()):
+            raise ValueError("evaluate_actions: a masked position holds a token the grammar does not allow there")
+        lp = log_dists.gather(2, idx.clamp(min=0).unsqueeze(-1)).squeeze(-1)
+        lp = torch.where(mask, lp, torch.zeros_like(lp))
+        ent = torch.where(mask, masked_entropy(log_dists, allowed), torch.zeros_like(lp))
+    return EvalOutput(lp, ent, values, log_dists, allowed)
+
+
+class GrammarLogitsProcessor(LogitsProcessor):
+    """The same grammar for `generate()`: scores outside the allowed set -> finfo.min."""
+
+    def __init__(self, grammar: ActionGrammar, vocab_size: int, prompt_length: int = 0) -> None:
+        self.grammar = grammar
+        self.prompt_length = prompt_length
+        self.masks = torch.zeros(K_MAX + 1, vocab_size, dtype=torch.bool)
+        for k in range(3):
+            self.masks[k, list(grammar.allowed_ids(k))] = True
+        self.masks[3, [grammar.land_id, grammar.eos_id]] = True
+        self.masks[4:, grammar.eos_id] = True  # after LAND; rows that ended are padded by generate
+
+    def __call__(self, input_ids: torch.LongTensor, scores: torch.Tensor) -> torch.Tensor:
+        k = min(input_ids.shape[1] - self.prompt_length, K_MAX)
+        allowed = self.masks[k].to(scores.device)
+        return scores.masked_fill(~allowed, torch.finfo(scores.dtype).min)
+
+
+@torch.no_grad()
+def generate_tokens(policy: VlaPolicy, inputs: PolicyInputs, greedy: bool = True, temperature: float = 1.0) -> torch.Tensor:
+    """Action tokens via `transformers.generate()` with the grammar processor ([B, K], pad-filled)."""
+    with eval_mode(policy):
+        embeds, mask = prefix_embeddings(policy, inputs)
+        vocab = policy.backbone.get_output_embeddings().weight.shape[0]
+        proc = GrammarLogitsProcessor(policy.grammar, vocab)
+        pad = policy.tokenizer.pad_token_id
+        kwargs: dict[str, Any] = {"do_sample": False} if greedy else {"do_sample": True, "temperature": temperature,
+                                                                      "top_k": None, "top_p": None}
+        out = policy.backbone.generate(
+            inputs_embeds=embeds, attention_mask=mask, max_new_tokens=K_MAX, logits_processor=LogitsProcessorList([proc]),
+            pad_token_id=pad, eos_token_id=policy.grammar.eos_id, **kwargs,
+        )
+    tokens = torch.full((out.shape[0], K_MAX), pad, dtype=torch.long, device=out.device)
+    tokens[:, : out.shape[1]] = out[:, :K_MAX]
+    return tokens
