@@ -243,3 +243,16 @@ def test_explained_variance():
     assert explained_variance(torch.full((4,), 2.5), R) == pytest.approx(0.0)
     assert explained_variance(R * 0.5, R) == pytest.approx(0.75)  # residual 0.5 R
     assert math.isnan(explained_variance(R, torch.ones(4)))
+
+
+@pytest.mark.parametrize("level", ["token", "sequence"])
+def test_microbatch_accumulation_equals_full_batch(level):
+    # PPO.md 5.5 item 9: 1 x 8 == 8 x 1 gradient accumulation (each microbatch loss / 8).
+    new, old, adv, mask = _batch(seed=7, B=8, K=4)
+    full_in = new.clone().requires_grad_(True)
+    ppo_policy_loss(level, full_in, old, adv, mask, 0.2)[0].backward()
+    acc_in = new.clone().requires_grad_(True)
+    for i in range(8):
+        loss, _ = ppo_policy_loss(level, acc_in[i : i + 1], old[i : i + 1], adv[i : i + 1], mask[i : i + 1], 0.2)
+        (loss / 8).backward()
+    torch.testing.assert_close(acc_in.grad, full_in.grad, rtol=1e-6, atol=1e-7)
