@@ -21,6 +21,7 @@ import numpy as np
 
 from recoverfly.config.sim import ActionRanges, EventsConfig, SimConfig
 from recoverfly.data.occupancy import Geometry, HeightMap, height_map
+from recoverfly.sim.objects import world_parts
 from recoverfly.sim.scene_spec import ObjectSpec, SceneSpec
 
 Vec3 = tuple[float, float, float]
@@ -94,6 +95,9 @@ class Expert:
         self.geometry = Geometry.from_scene(scene)
         self.inflate = sim.drone_radius + margin
         self.hmap: HeightMap = height_map(self.geometry, scene.bounds, grid_m, self.inflate)
+        edge = int(math.ceil(self.inflate / grid_m))  # the map bounds are walls to the env
+        top = self.hmap.top
+        top[:edge, :] = top[-edge:, :] = top[:, :edge] = top[:, -edge:] = math.inf
         acts: ActionRanges = sim.actions
         self.fwd = BinGrid(*acts.forward, acts.n_bins)
         self.vert = BinGrid(*acts.vertical, acts.n_bins)
@@ -294,9 +298,14 @@ class Expert:
             return False
         if pts[:, 2].max() > sim.max_altitude - sim.drone_radius - 0.5:
             return False
+        xmin, ymin, xmax, ymax = self.scene.bounds
+        pad = sim.drone_radius + 0.5
+        if (pts[:, 0].min() < xmin + pad or pts[:, 0].max() > xmax - pad
+                or pts[:, 1].min() < ymin + pad or pts[:, 1].max() > ymax - pad):
+            return False
         geom = self.geometry
         if objects:
-            geom = geom.merged(Geometry.from_primitives([p for o in objects for p in o.parts]))
+            geom = geom.merged(Geometry.from_primitives([p for o in objects for p in world_parts(o)]))
         r = sim.drone_radius + self.verify_margin
         if geom.first_hit(pts, r) >= 0:
             return False

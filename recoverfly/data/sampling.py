@@ -17,7 +17,8 @@ from recoverfly.config.sim import EventsConfig, SimConfig
 from recoverfly.data.episodes import EpisodeRecord, ObjectRecord, Pose, Split
 from recoverfly.data.expert import Expert, ExpertPlan
 from recoverfly.data.occupancy import Geometry
-from recoverfly.sim.objects import COLOURS, SIZES, build_object
+from recoverfly.errors import ConfigError
+from recoverfly.sim.objects import COLOURS, SIZES, build_object, world_parts
 from recoverfly.sim.scene_spec import Box, Cylinder, ObjectSpec, SceneSpec
 
 Difficulty = Literal["easy", "hard"]
@@ -55,7 +56,7 @@ class SceneSampler:
                   & (centres[:, 1] > ymin + EDGE_M) & (centres[:, 1] < ymax - EDGE_M))
         self.ground = centres[inside]
         if len(self.ground) == 0:
-            raise RuntimeError(f"scene {self.scene.scene_id} has no free ground for objects")
+            raise ConfigError(f"scene {self.scene.scene_id} has no free ground for objects; enlarge data.city_size_m")
 
     # -- objects ---------------------------------------------------------------------------
     def _object(self, rng: np.random.Generator, category: str, colour: str, xy: np.ndarray,
@@ -105,7 +106,7 @@ class SceneSampler:
                 if plan is None or _difficulty(plan.length, d) != want or not lo_len <= plan.length <= hi_len:
                     continue
                 return self._record(rng, episode_id, split, target, distractors, start, plan)
-        raise RuntimeError(f"could not sample a {want} episode in scene {self.scene.scene_id} "
+        raise ConfigError(f"could not sample a {want} episode in scene {self.scene.scene_id} "
                            f"(route {lo_len:.0f}-{hi_len:.0f} m); enlarge data.city_size_m or the route range")
 
     def _objects(self, rng: np.random.Generator, categories: Sequence[str]):
@@ -203,7 +204,7 @@ def _record_of(spec: ObjectSpec) -> ObjectRecord:
 def _aabb(spec: ObjectSpec) -> tuple[np.ndarray, np.ndarray]:
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
-    for p in spec.parts:
+    for p in world_parts(spec):
         c = np.asarray(p.center)
         if isinstance(p, Box):
             e = np.asarray(p.half_extents)
@@ -217,4 +218,4 @@ def _aabb(spec: ObjectSpec) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _geometry(objects: Sequence[ObjectSpec]) -> Geometry:
-    return Geometry.from_primitives([p for o in objects for p in o.parts])
+    return Geometry.from_primitives([p for o in objects for p in world_parts(o)])

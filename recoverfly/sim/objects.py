@@ -1,9 +1,10 @@
 """The object catalogue: categories, colours and sizes of targets and distractors.
 
-`build_object` turns an `ObjectRecord` into primitives in WORLD coordinates (already offset by
-the record's position and turned by its yaw), so the world and the expert's collision checker
-can place the parts as they are. Boxes are axis-aligned, so an object's yaw is rounded to the
-nearest quarter turn. Categories are built at a scale where a target covers at least 16 pixels
+`build_object` turns an `ObjectRecord` into primitives in the OBJECT frame, as `ObjectSpec`
+defines them: relative to `position` (the base centre on the ground) at yaw 0; the world turns
+each part by `spec.yaw` about the base and offsets it by `position`. `world_parts` applies the
+same transform for the expert's numpy checker. The yaw is rounded to a quarter turn, so a
+turned box is still axis-aligned in the world. Categories are built at a scale where a target covers at least 16 pixels
 of a 64x64, 90-degree camera from 20 m (a side or top silhouette of at least 6.25 m^2, one pixel
 being 0.625 m there); people (about 2.9x life size), bicycles, benches and tents are therefore
 scaled up, keeping their proportions so they stay recognisable.
@@ -193,7 +194,7 @@ def _colour(role: str, body: RGBA, colour: str) -> RGBA:
 
 
 def build_object(rec: ObjectRecord) -> ObjectSpec:
-    """Primitive parts of a catalogue object in world coordinates (see the module docstring)."""
+    """Primitive parts of a catalogue object in its own frame (see the module docstring)."""
     if rec.category not in _BUILDERS:
         raise ValueError(f"unknown object category {rec.category!r}")
     if rec.colour not in COLOURS:
@@ -202,24 +203,40 @@ def build_object(rec: ObjectRecord) -> ObjectSpec:
         raise ValueError(f"unknown object size {rec.size!r}")
     s = SIZES[rec.size] * _CATEGORY_SCALE.get(rec.category, 1.0)
     body = COLOURS[rec.colour]
-    turns = quarter_turns(rec.yaw)
-    px, py, pz = rec.position
     parts: list[Primitive] = []
     for part in _BUILDERS[rec.category]():
         kind, (cx, cy, cz) = part[0], part[1]
-        rx, ry = _rotate(cx * s, cy * s, turns)
-        centre = (px + rx, py + ry, pz + cz * s)
+        centre = (cx * s, cy * s, cz * s)
         rgba = _colour(part[-1], body, rec.colour)
         if kind == "box":
             hx, hy, hz = part[2]
-            if turns % 2:
-                hx, hy = hy, hx
             parts.append(Box(centre, (hx * s, hy * s, hz * s), rgba))
         elif kind == "cyl":
             parts.append(Cylinder(centre, part[2] * s, part[3] * s, rgba))
         else:
             parts.append(Sphere(centre, part[2] * s, rgba))
-    return ObjectSpec(rec.category, rec.colour, rec.size, rec.position, turns * math.pi / 2, tuple(parts))
+    yaw = quarter_turns(rec.yaw) * math.pi / 2
+    return ObjectSpec(rec.category, rec.colour, rec.size, tuple(rec.position), yaw, tuple(parts))
+
+
+def world_parts(spec: ObjectSpec) -> tuple[Primitive, ...]:
+    """The parts in world coordinates: turned by the (quarter-turn) yaw, offset by the position."""
+    turns = quarter_turns(spec.yaw)
+    px, py, pz = spec.position
+    out: list[Primitive] = []
+    for p in spec.parts:
+        rx, ry = _rotate(p.center[0], p.center[1], turns)
+        centre = (px + rx, py + ry, pz + p.center[2])
+        if isinstance(p, Box):
+            hx, hy, hz = p.half_extents
+            if turns % 2:
+                hx, hy = hy, hx
+            out.append(Box(centre, (hx, hy, hz), p.rgba))
+        elif isinstance(p, Cylinder):
+            out.append(Cylinder(centre, p.radius, p.height, p.rgba))
+        else:
+            out.append(Sphere(centre, p.radius, p.rgba))
+    return tuple(out)
 
 
 def object_extent(category: str, size: str) -> tuple[float, float, float]:

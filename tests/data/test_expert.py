@@ -7,11 +7,10 @@ import pytest
 
 from recoverfly.config.data import DataConfig
 from recoverfly.config.sim import EventsConfig, SimConfig
-from recoverfly.data.episodes import ObjectRecord
 from recoverfly.data.expert import LAND, BinGrid, Expert, simulate, wrap_angle
 from recoverfly.data.occupancy import Geometry, height_map
 from recoverfly.data.sampling import SceneSampler
-from recoverfly.sim.objects import TRAIN_CATEGORIES, build_object
+from recoverfly.sim.objects import TRAIN_CATEGORIES, build_object, world_parts
 from recoverfly.sim.scene import get_scene
 from recoverfly.sim.scene_spec import Box, Cylinder, SceneSpec, Sphere
 
@@ -125,11 +124,14 @@ def test_expert_paths_are_collision_free(sampled):
         pts = np.asarray(rec.reference_path)
         scene = sampler.scene
         objects = [build_object(o) for o in (rec.target, *rec.distractors)]
-        prims = [*scene.buildings, *scene.obstacles, *(p for o in objects for p in o.parts)]
+        prims = [*scene.buildings, *scene.obstacles, *(p for o in objects for p in world_parts(o))]
         # Independent dense check and the conservative checker, at the exact drone radius.
         assert _clearance(pts, prims) >= sim.drone_radius + 0.1, rec.id
         assert Geometry.from_primitives(prims).first_hit(pts, sim.drone_radius) == -1
         assert pts[:, 2].min() > sim.min_altitude and pts[:, 2].max() < sim.max_altitude
+        xmin, ymin, xmax, ymax = scene.bounds
+        assert xmin + sim.drone_radius < pts[:, 0].min() and pts[:, 0].max() < xmax - sim.drone_radius
+        assert ymin + sim.drone_radius < pts[:, 1].min() and pts[:, 1].max() < ymax - sim.drone_radius
 
 
 def test_expert_avoids_tall_buildings_rather_than_overflying(sampled):
@@ -192,7 +194,7 @@ def test_objects_stand_in_free_space(sampled):
     for sampler, rec, _ in sampled[3]:
         g = sampler.expert.geometry
         for o in (rec.target, *rec.distractors):
-            for p in build_object(ObjectRecord(**o.model_dump())).parts:
+            for p in world_parts(build_object(o)):
                 c = np.asarray(p.center)
                 e = np.asarray(p.half_extents) if isinstance(p, Box) else np.full(3, getattr(p, "radius", 0.0))
                 assert not g.box_overlaps(c - e, c + e, 0.0)

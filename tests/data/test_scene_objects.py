@@ -8,7 +8,7 @@ import pytest
 from recoverfly.config.data import DataConfig
 from recoverfly.data.episodes import ObjectRecord
 from recoverfly.sim.objects import (COLOURS, SIZES, TRAIN_CATEGORIES, UNSEEN_CATEGORIES, build_object,
-                                    object_extent)
+                                    object_extent, world_parts)
 from recoverfly.sim.scene import MAX_BUILDINGS, MAX_THIN, _build, get_scene, scene_catalogue
 from recoverfly.sim.scene_spec import Box, Cylinder, Sphere
 
@@ -69,17 +69,21 @@ def test_categories_disjoint_and_buildable():
         assert spec.parts and any(p.rgba == COLOURS["red"] for p in spec.parts)
 
 
-def test_parts_in_world_coordinates_and_quarter_turns():
-    rec = ObjectRecord(category="bus", colour="blue", size="medium", position=(100.0, -50.0, 0.0), yaw=math.pi / 2)
+def test_parts_in_object_frame_and_quarter_turns():
+    rec = ObjectRecord(category="bus", colour="blue", size="medium", position=(100.0, -50.0, 0.0), yaw=1.4)
     spec = build_object(rec)
-    xs = [p.center[0] for p in spec.parts]
-    ys = [p.center[1] for p in spec.parts]
+    assert spec.yaw == pytest.approx(math.pi / 2)  # rounded to a quarter turn
+    assert spec.position == (100.0, -50.0, 0.0)
+    assert spec.parts[0].center[:2] == (0.0, 0.0) and spec.parts[0].half_extents[0] == pytest.approx(6.0)
+    world = world_parts(spec)
+    xs = [p.center[0] for p in world]
+    ys = [p.center[1] for p in world]
     assert 95 < min(xs) and max(xs) < 105 and -57 < min(ys) and max(ys) < -43
-    body = spec.parts[0]
     # Turned a quarter: the 12 m length now lies along y.
-    assert body.half_extents[1] == pytest.approx(6.0) and body.half_extents[0] == pytest.approx(1.25)
-    assert spec.yaw == pytest.approx(math.pi / 2)
-    assert min(p.center[2] for p in spec.parts) > 0  # above the ground
+    assert world[0].half_extents[1] == pytest.approx(6.0) and world[0].half_extents[0] == pytest.approx(1.25)
+    wheel = world[2]
+    assert wheel.center[:2] == pytest.approx((100.0 - spec.parts[2].center[1], -50.0 + spec.parts[2].center[0]))
+    assert min(p.center[2] for p in world) > 0  # above the ground
     with pytest.raises(ValueError, match="unknown object category"):
         build_object(ObjectRecord(category="dragon", colour="red", size="small", position=(0, 0, 0)))
 
