@@ -64,5 +64,5 @@ class EvalConfig(Section):
     greedy: bool = True
     temperature: float = Field(1.0, gt=0)
     num_envs: int = Field(8, ge=1, description="episodes stepped together (batched policy)")
-    num_workers: int = Field(0, ge=0, description="env worker processes; 0 runs envs in-process")
     fixed_command: tuple[float, float, float] = (2.5, 0.0, 0.0)
+    start_jitter_m: float = Field(0.5, ge=0, description="each seed shifts the start by up to this")

@@ -103,7 +103,10 @@ class PolicyAgent:
 
         from recoverfly.policy.checkpoint import load_policy
 
+        from recoverfly.rl.trainer import fingerprint
+
         self.name = name or checkpoint.name
+        self.fingerprint = fingerprint(checkpoint)  # which training produced it: stale results are refused
         self._policy = load_policy(checkpoint, cfg)
         self._policy.eval()
         self._greedy = cfg.eval.greedy

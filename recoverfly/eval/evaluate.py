@@ -87,6 +87,7 @@ def evaluate(
         out_dir,
         {
             "policy": str(policy) if policy else agent.name,
+            "policy_config": getattr(agent, "fingerprint", None),
             "data": cfg.section_hash("data"),
             "protocol": cfg.section_hash("sim", "events", "prompt", "eval"),
         },
@@ -105,6 +106,13 @@ def evaluate(
     have = {(d["episode_id"], d["seed"]) for d in done}
     todo = [job for job in jobs if (job[0].id, job[1]) not in have]
 
+    metrics_path = out_dir / "metrics.json"
+    if not todo and metrics_path.is_file():  # up to date: nothing to play, nothing to rewrite
+        metrics = json.loads(metrics_path.read_text())
+        if show:
+            _show(metrics, agent.name)
+        return EvalResult(metrics=metrics, out_dir=out_dir)
+
     with episodes_path.open("a") as fh, _progress(progress, len(jobs), len(have), agent.name) as advance:
         def on_result(line: dict) -> None:
             fh.write(json.dumps(line, sort_keys=True) + "\n")
@@ -115,9 +123,9 @@ def evaluate(
         run_jobs(cfg, agent, todo, on_result)
 
     metrics = aggregate(done, seeds)
-    tmp = out_dir / "metrics.json.tmp"
+    tmp = metrics_path.with_name("metrics.json.tmp")
     tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True))
-    os.replace(tmp, out_dir / "metrics.json")
+    os.replace(tmp, metrics_path)
     if show:
         _show(metrics, agent.name)
     return EvalResult(metrics=metrics, out_dir=out_dir)

@@ -104,7 +104,7 @@ def returns_figure(series: Mapping[str, Sequence[float]], path: Path) -> Path:
 
 def train_scene_counts(manifest: Mapping[str, Any]) -> list[tuple[str, int]]:
     """(scene_id, training episodes) in decreasing count. The ONE place that knows the keys."""
-    counts = manifest["counts"]["train_per_scene"]
+    counts = manifest["splits"]["train"]["per_scene"]
     return sorted(((str(s), int(c)) for s, c in counts.items()), key=lambda sc: (-sc[1], sc[0]))
 
 

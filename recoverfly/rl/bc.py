@@ -187,7 +187,7 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
                 loss, acc = _bc_step(policy, fit, idx, grad=True)
                 grad_norm = loop.step(loss)
                 loop.schedule_step()
-                losses.append(float(loss))
+                losses.append(loss.item())
                 accs.append(acc)
                 bar.advance(train_task, info=f"loss {losses[-1]:.3f} acc {acc:.2f}")
             val_loss, val_acc = _evaluate(policy, val, cfg.bc.batch_size)
@@ -211,7 +211,7 @@ def _evaluate(policy, samples, batch_size: int) -> tuple[float | None, float | N
     for i in range(0, len(samples), batch_size):
         idx = list(range(i, min(i + batch_size, len(samples))))
         loss, acc = _bc_step(policy, samples, idx, grad=False)
-        losses.append(float(loss))
+        losses.append(loss.item())
         accs.append(acc)
         sizes.append(len(idx))
     return float(np.average(losses, weights=sizes)), float(np.average(accs, weights=sizes))

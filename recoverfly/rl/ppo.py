@@ -69,8 +69,8 @@ def ppo_update(
             valid = masks[idx]
             entropy = (out.entropy * valid).sum() / valid.sum().clamp(min=1)
             for key, value in {
-                "loss": float(loss), "policy_loss": float(policy_loss), "value_loss": float(value_loss),
-                "kl_ref": float(kl), "entropy": float(entropy), "grad_norm": grad_norm,
+                "loss": loss.item(), "policy_loss": policy_loss.item(), "value_loss": value_loss.item(),
+                "kl_ref": kl.item(), "entropy": entropy.item(), "grad_norm": grad_norm,
                 "approx_kl": stats["approx_kl"], "clip_frac": stats["clip_frac"],
             }.items():
                 sums[key] += value

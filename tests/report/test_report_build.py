@@ -57,7 +57,7 @@ def run_dir(tmp_path):
         {"task_id": "t", "scene": "s0", "failure": "stuck", "state": "solved", "attempts": 1}])
     (run / "data").mkdir()
     (run / "data" / "manifest.json").write_text(json.dumps(
-        {"counts": {"train_per_scene": {"s0": 30, "s1": 3}}, "scenes": []}))
+        {"splits": {"train": {"per_scene": {"s0": 30, "s1": 3}}}, "scenes": []}))
     return run
 
 

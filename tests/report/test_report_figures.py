@@ -13,7 +13,7 @@ POOL = {"entries": [{"task_id": "a", "scene": "s", "failure": "collision", "stat
                     {"task_id": "b", "scene": "s", "failure": "away", "state": "solved", "attempts": 1},
                     {"task_id": "c", "scene": "s", "failure": "stuck", "state": "solved", "attempts": 2},
                     {"task_id": "d", "scene": "s", "failure": "timeout", "state": "dropped", "attempts": 2}]}
-MANIFEST = {"counts": {"train_per_scene": {"s1": 40, "s0": 1545, "s2": 40, "s3": 17}},
+MANIFEST = {"splits": {"train": {"per_scene": {"s1": 40, "s0": 1545, "s2": 40, "s3": 17}}},
             "scenes": [{"scene_id": "s0", "role": "train"}]}
 
 

@@ -1,0 +1,50 @@
+"""`recoverfly pipeline` on tiny: the whole chain, skip on re-run, re-run only what a change touches."""
+
+from __future__ import annotations
+
+import json
+
+from typer.testing import CliRunner
+
+from conftest import TINY_RUN
+from recoverfly.cli import app
+
+runner = CliRunner()
+
+
+def mtimes(run_dir):
+    return {str(p.relative_to(run_dir)): p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file()}
+
+
+def pipeline(run_dir, *extra):
+    args = ["pipeline", "-c", "tiny", "--out", str(run_dir), "--seeds", "1"]
+    for o in [*TINY_RUN, "ppo.rollout_epochs=1", *extra]:
+        args += ["--set", o]
+    return runner.invoke(app, args)
+
+
+def test_pipeline_runs_skips_and_reruns_only_dependents(tmp_path):
+    run_dir = tmp_path / "run"
+    res = pipeline(run_dir)
+    assert res.exit_code == 0, res.output
+    for name in ("expert", "random", "fixed", "init", "final"):
+        metrics = json.loads((run_dir / "eval" / name / "metrics.json").read_text())
+        assert set(metrics) == {"seen", "unseen-map", "unseen-object"}
+    assert (run_dir / "stage1" / "policy").is_dir() and (run_dir / "stage2" / "policy").is_dir()
+    report = (run_dir / "report" / "report.md").read_text()
+    assert "RecoverFly" in report and "Expert" in report
+
+    before = mtimes(run_dir)
+    res = pipeline(run_dir)
+    assert res.exit_code == 0, res.output
+    after = mtimes(run_dir)
+    unchanged = [k for k in before if not k.startswith("report/")]
+    assert all(after[k] == before[k] for k in unchanged)  # nothing but the report was rewritten
+
+    res = pipeline(run_dir, "ppo.clip=0.1")  # touches RL only: data, init and baselines stay
+    assert res.exit_code == 0, res.output
+    again = mtimes(run_dir)
+    for kept in ("data/train.jsonl", "init/log.jsonl", "eval/expert/episodes.jsonl", "eval/init/episodes.jsonl"):
+        assert again[kept] == before[kept]
+    for redone in ("stage1/log.jsonl", "stage2/log.jsonl", "eval/final/episodes.jsonl"):
+        assert again[redone] != before[redone]

@@ -1,0 +1,104 @@
+"""RL stage training on the real tiny benchmark: PPO invariants, reference KL, resume, torchrun."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from recoverfly.config import load_config
+from recoverfly.errors import UserError
+from recoverfly.rl.trainer import train_stage
+
+TIMING_KEYS = {"rollout_s", "update_s"}
+
+
+def log_lines(stage_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (stage_dir / "log.jsonl").read_text().splitlines()]
+
+
+def cfg_with(tiny_run, *extra):
+    overrides, _ = tiny_run
+    return load_config("tiny", [*overrides, *extra])
+
+
+def test_lr_zero_keeps_ratio_one_and_kl_zero_every_epoch(tiny_run, tmp_path):
+    cfg = cfg_with(tiny_run, "ppo.policy_lr=0", "ppo.value_lr=0")
+    out = train_stage(cfg, 1, out=tmp_path / "s1", progress=False)
+    lines = log_lines(out)
+    assert len(lines) == cfg.ppo.rollout_epochs
+    for rec in lines:
+        assert abs(rec["ratio_min"] - 1) < 1e-5 and abs(rec["ratio_max"] - 1) < 1e-5
+        assert rec["clip_frac"] == 0.0
+        assert abs(rec["approx_kl"]) < 1e-7
+        assert abs(rec["kl_ref"]) < 1e-7  # zero-init LoRA: adapter-disabled == initial policy
+        assert rec["env_steps"] >= cfg.ppo.global_batch
+    assert (out / "policy").is_dir() and (out / "replay_pool.json").is_file()
+
+
+def test_stage2_reference_is_the_final_stage1_policy(tiny_run, tmp_path):
+    cfg = cfg_with(tiny_run, "ppo.policy_lr=0.05", "ppo.warmup_steps=0")
+    s1 = train_stage(cfg, 1, out=tmp_path / "s1", progress=False)
+    assert max(r["kl_ref"] for r in log_lines(s1)) > 1e-6  # stage 1 moved away from the init
+    cfg0 = cfg_with(tiny_run, "ppo.policy_lr=0", "ppo.value_lr=0", "ppo.rollout_epochs=1")
+    s2 = train_stage(cfg0, 2, init=s1, out=tmp_path / "s2", progress=False)
+    (rec,) = log_lines(s2)
+    assert abs(rec["kl_ref"]) < 1e-7  # the stage-2 reference is the merged stage-1 policy
+    pool = json.loads((s2 / "replay_pool.json").read_text())
+    carried = json.loads((s1 / "replay_pool.json").read_text())
+    assert {e["task_id"] for e in carried["entries"]} <= {e["task_id"] for e in pool["entries"]}
+
+
+def _weights(stage_dir: Path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    out = {}
+    for f in sorted((stage_dir / "policy").glob("*.safetensors")):
+        out.update({f"{f.name}:{k}": v for k, v in load_file(f).items()})
+    return out
+
+
+def test_resume_equals_uninterrupted_run(tiny_run, tmp_path):
+    cfg = cfg_with(tiny_run, "ppo.policy_lr=0.01")
+    full = train_stage(cfg, 1, out=tmp_path / "full", progress=False)
+    cut = train_stage(cfg, 1, out=tmp_path / "cut", progress=False, stop_after=1)
+    assert not (cut / "policy").exists() and len(log_lines(cut)) == 1
+    with pytest.raises(UserError, match="--resume"):
+        train_stage(cfg, 1, out=cut, progress=False)
+    train_stage(cfg, 1, out=cut, progress=False, resume=True)
+    strip = lambda lines: [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in lines]
+    assert strip(log_lines(full)) == strip(log_lines(cut))
+    a, b = _weights(full), _weights(cut)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert json.loads((full / "replay_pool.json").read_text()) == json.loads((cut / "replay_pool.json").read_text())
+
+
+def test_single_stage_config_refuses_stage2(tiny_run, tmp_path):
+    cfg = cfg_with(tiny_run, "curriculum.stage2=null")
+    with pytest.raises(UserError, match="single stage"):
+        train_stage(cfg, 2, init=tmp_path, out=tmp_path / "s2", progress=False)
+
+
+def test_missing_init_names_the_command(tiny_run, tmp_path):
+    cfg = cfg_with(tiny_run)
+    with pytest.raises(UserError, match="recoverfly pretrain"):
+        train_stage(cfg, 1, init=tmp_path / "nothing", out=tmp_path / "s1", progress=False)
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes(tiny_run, tmp_path):
+    overrides, _ = tiny_run
+    sets = [a for o in [*overrides, "ppo.rollout_epochs=1", "run.threads=1"] for a in ("--set", o)]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
+           "-m", "recoverfly.cli", "train", "--stage", "1", "-c", "tiny", *sets, "--out", str(tmp_path / "ddp")]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (rec,) = log_lines(tmp_path / "ddp")
+    assert rec["episodes"] >= 2 * 2  # both ranks' episodes were gathered
+    assert (tmp_path / "ddp" / "policy").is_dir()
