@@ -54,11 +54,12 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
 
     from recoverfly.policy.model import enable_lora
     from recoverfly.rl.bc import build_initial_policy
-    from recoverfly.rl.loop import TrainLoop
+    from recoverfly.rl.loop import TrainLoop, configure_torch
     from recoverfly.rl.ppo import ppo_update
     from recoverfly.rl.rollout import Collector
     from recoverfly.sim.vector import VectorEnv
 
+    configure_torch(cfg.run.threads)
     console = console or Console()
     episodes = _dataset_episodes(cfg)
     scene_lookup = object_builder = None

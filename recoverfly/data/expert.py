@@ -128,7 +128,7 @@ class Expert:
         route = self._route((x0, y0), (goal[0], goal[1]), z0)
         if route is None:
             return None
-        actions = self._track(start, route, goal[2])
+        actions = self._track(start, route, goal[2], target)
         if actions is None:
             return None
         poses = simulate(start, actions)
@@ -219,7 +219,8 @@ class Expert:
         return np.asarray(out)
 
     # -- tracking --------------------------------------------------------------------
-    def _track(self, start: Sequence[float], route: np.ndarray, z_land: float) -> list[Action] | None:
+    def _track(self, start: Sequence[float], route: np.ndarray, z_land: float,
+               target: Vec3 | None = None) -> list[Action] | None:
         x, y, z, yaw = (float(v) for v in start)
         seg = np.diff(route, axis=0)
         seg_len = np.linalg.norm(seg, axis=1)
@@ -266,6 +267,14 @@ class Expert:
                 return None  # cannot progress on the bin grid
         else:
             return None
+        # Face the target before landing: the final steps then read "straight ahead", so the
+        # off-axis direction phrases keep meaning "turn and go", never "stop here".
+        if target is not None:
+            bi = self.yaw.nearest(wrap_angle(math.atan2(target[1] - y, target[0] - x) - yaw))
+            dpsi = self.yaw.value(bi)
+            if abs(dpsi) > 1e-9:
+                actions.append((0.0, 0.0, dpsi, 0))
+                yaw = wrap_angle(yaw + dpsi)
         # Vertical descent in place to the landing altitude, then LAND.
         while z - z_land > self.vert.step / 2 and len(actions) < limit:
             b = self.vert.nearest(max(z_land - z, -self.max_dz))

@@ -26,7 +26,7 @@ from recoverfly.errors import DataError, MissingPrerequisite
 from recoverfly.sim.objects import COLOURS, SIZES, TRAIN_CATEGORIES, UNSEEN_CATEGORIES
 from recoverfly.sim.scene import scene_catalogue, get_scene
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: the expert faces the target before landing
 MANIFEST = "manifest.json"
 
 

@@ -18,7 +18,7 @@ import torch
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.errors import UserError
-from recoverfly.rl.loop import STATE_FILE, TrainLoop, seed_everything, write_json
+from recoverfly.rl.loop import configure_torch, STATE_FILE, TrainLoop, seed_everything, write_json
 from recoverfly.rl.rollout import policy_obs
 
 DIRECTION_PHRASES = ("straight ahead", "forward-right", "to your right", "to your right rear",
@@ -136,8 +136,7 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
         return out
     if restart_stale and state_meta(out) not in (None, meta):
         (out / STATE_FILE).unlink()
-    if cfg.run.threads:
-        torch.set_num_threads(cfg.run.threads)
+    configure_torch(cfg.run.threads)
     seed_everything(cfg.run.seed)
     dataset = load_dataset(cfg)
     train_eps = dataset.split("train")

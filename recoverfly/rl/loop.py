@@ -27,6 +27,12 @@ class TrainingDiverged(UserError):
     """A loss or gradient became NaN/Inf; the last good checkpoint is kept."""
 
 
+def configure_torch(threads: int | None) -> None:
+    """Apply `run.threads`: one thread per process avoids spin-waiting when jobs share cores."""
+    if threads:
+        torch.set_num_threads(threads)
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)

@@ -21,7 +21,7 @@ import torch
 from recoverfly.config import RecoverflyConfig
 from recoverfly.errors import MissingPrerequisite, UserError
 from recoverfly.rl.distributed import init_distributed
-from recoverfly.rl.loop import LOG_FILE, STATE_FILE, TrainLoop, seed_everything, write_json
+from recoverfly.rl.loop import configure_torch, LOG_FILE, STATE_FILE, TrainLoop, seed_everything, write_json
 from recoverfly.rl.rollout import Collector, event_counts, mean_or_zero
 
 POLICY_DIR = "policy"
@@ -175,8 +175,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
         for name in (STATE_FILE, LOG_FILE, POOL_FILE, META_FILE):
             (out / name).unlink(missing_ok=True)
     dist = init_distributed(cfg.run.device)
-    if cfg.run.threads:
-        torch.set_num_threads(cfg.run.threads)
+    configure_torch(cfg.run.threads)
     out.mkdir(parents=True, exist_ok=True)
     seed = cfg.run.seed + 1000 * stage + dist.rank
     seed_everything(seed)

@@ -15,10 +15,12 @@ def test_expert_commands_succeed_in_the_env():
     env = env_mod.UavVlnEnv(cfg, max_worlds=4)
     try:
         for ep in episodes:
-            env.reset(options={"episode": ep})
+            obs, _ = env.reset(options={"episode": ep})
             events = []
             for k, (dx, dz, dpsi, land) in enumerate(ep.expert_actions):
-                _, _, term, trunc, info = env.step({"command": np.array([dx, dz, dpsi]), "land": land, "invalid": 0})
+                if land:  # the expert lands facing the target, so its last prompt reads "straight ahead"
+                    assert "straight ahead" in obs["prompt"], (ep.id, obs["prompt"])
+                obs, _, term, trunc, info = env.step({"command": np.array([dx, dz, dpsi]), "land": land, "invalid": 0})
                 events.append(info["event"])
                 if term or trunc:
                     break
