@@ -242,10 +242,12 @@ def report_cmd(
     out: Optional[Path] = typer.Option(None, "--out", help="report directory (default RUN_DIR/report)"),
 ) -> None:
     """Tables in the paper's layouts (terminal, Markdown, LaTeX, CSV) and PNG figures."""
+    from rich.console import Console
+
     from recoverfly.pipeline import build_report
 
     cfg = _load(config, set_)
-    paths = build_report(cfg, kind, run_dirs or [], out)
+    paths = build_report(cfg, kind, run_dirs or [], out, console=Console())
     for p in paths:
         typer.echo(str(p))
 

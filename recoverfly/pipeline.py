@@ -95,7 +95,8 @@ def run_study(cfg: RecoverflyConfig, study: str) -> Path:
 REPORT_KINDS = ("main", "ablations", "sampling", "replay", "ppo", "all")
 
 
-def build_report(cfg: RecoverflyConfig, kind: str, run_dirs: list[Path], out: Path | None) -> list[Path]:
+def build_report(cfg: RecoverflyConfig, kind: str, run_dirs: list[Path], out: Path | None,
+                 console=None) -> list[Path]:
     """Write the report; with no run directories, read the preset's default locations."""
     from recoverfly.report.build import report
 
@@ -112,4 +113,5 @@ def build_report(cfg: RecoverflyConfig, kind: str, run_dirs: list[Path], out: Pa
         if not Path(d).is_dir():
             hint = f"recoverfly study --study {kind}" if kind in ("ablations", "sampling", "ppo") else "recoverfly pipeline"
             raise MissingPrerequisite(f"{d} does not exist: run `{hint}` first")
-    return report(kind, [Path(d) for d in run_dirs], Path(out) if out else cfg.run_dir / "report")
+    return report(kind, [Path(d) for d in run_dirs], Path(out) if out else cfg.run_dir / "report",
+                  console=console, seeds=[str(s) for s in cfg.eval.seeds])
