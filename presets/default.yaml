@@ -9,6 +9,9 @@ data:
 eval:
   seeds: [1, 42, 12345]
   num_envs: 16
+bc:
+  epochs: 8
+  augment: true        # corrective states (the TravelUAV-DA analogue): +14 pp seen SR in our runs
 ppo:
   rollout_epochs: 12
   global_batch: 256

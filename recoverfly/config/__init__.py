@@ -70,8 +70,15 @@ class RecoverflyConfig(Section):
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
 
     def section_hash(self, *sections: str) -> str:
-        """Stable hash of some sections: the key that decides whether an output is stale."""
-        payload = {name: self.to_dict()[name] for name in sections}
+        """Stable hash of some sections: the key that decides whether an output is stale.
+
+        Where things live and how fast they run (run.dir, data.dir, threads, workers, device)
+        do not change results, so they are left out: only `run.seed` counts from `run`.
+        """
+        raw = self.to_dict()
+        raw["run"] = {"seed": raw["run"]["seed"]}
+        raw["data"].pop("dir", None)
+        payload = {name: raw[name] for name in sections}
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
     def with_overrides(self, overrides: dict[str, Any]) -> "RecoverflyConfig":

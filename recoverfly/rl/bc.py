@@ -178,7 +178,7 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
             start_epoch = extra["epoch"]
             gen.set_state(extra["gen"])
         else:
-            loop._truncate_log(0)
+            loop.truncate_log(0)
         train_task = bar.add("behaviour cloning", cfg.bc.epochs * steps_per_epoch, start_epoch * steps_per_epoch)
         for epoch in range(start_epoch, cfg.bc.epochs):
             t0, losses, accs = time.perf_counter(), [], []

@@ -89,7 +89,8 @@ class TrainLoop:
             fh.write(json.dumps(record, sort_keys=True) + "\n")
         self.log_lines += 1
 
-    def _truncate_log(self, lines: int) -> None:
+    def truncate_log(self, lines: int = 0) -> None:
+        """Keep the first `lines` log lines (those of the checkpoint being resumed); 0 starts afresh."""
         path = self.out_dir / LOG_FILE
         kept = path.read_text().splitlines(keepends=True)[:lines] if path.is_file() else []
         tmp = path.with_name(path.name + ".tmp")
@@ -141,7 +142,7 @@ class TrainLoop:
         random.setstate(state["python_rng"])
         np.random.set_state(state["numpy_rng"])
         torch.set_rng_state(state["torch_rng"])
-        self._truncate_log(state["log_lines"])
+        self.truncate_log(state["log_lines"])
         return state["extra"]
 
 

@@ -218,10 +218,10 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
         pool = FailurePool.from_json(extra["pool"], max_attempts=cfg.replay.max_attempts)
         source.pool = pool
         torch_gen.set_state(extra["torch_gen"])
-    elif stage == 1 and cfg.replay.enabled and cfg.replay.seed_episodes > 0:
-        _seed_pool(cfg, collector, source, pool, dist)
-    if start_epoch == 0 and not loop.has_state():
-        loop._truncate_log(0)
+    else:
+        loop.truncate_log(0)
+        if stage == 1 and cfg.replay.enabled and cfg.replay.seed_episodes > 0:
+            _seed_pool(cfg, collector, source, pool, dist)
 
     display = _Display(progress and dist.is_main, cfg.ppo.rollout_epochs, start_epoch, stage)
     with display:
