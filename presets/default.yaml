@@ -15,10 +15,11 @@ bc:
 ppo:
   rollout_epochs: 12
   global_batch: 256
-  minibatch: 64
+  minibatch: 32
+  update_epochs: 4
   num_envs: 16
-  policy_lr: 2.0e-4
-  value_lr: 5.0e-4
+  policy_lr: 3.0e-4
+  value_lr: 1.0e-3
   warmup_steps: 2
 replay:
   seed_episodes: 48

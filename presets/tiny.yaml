@@ -23,6 +23,7 @@ ppo:
   rollout_epochs: 2
   global_batch: 32
   minibatch: 16
+  update_epochs: 1
   num_envs: 4
 replay:
   seed_episodes: 4
