@@ -37,7 +37,9 @@ def bench_env(cfg: RecoverflyConfig, console: Console | None = None) -> dict:
 
 def bench_policy(cfg: RecoverflyConfig, console: Console | None = None) -> dict:
     from recoverfly.policy.bench import bench_policy as run, format_bench
+    from recoverfly.rl.loop import configure_torch
 
+    configure_torch(cfg.run.threads)
     console = console or Console()
     result = run(cfg)
     console.print(format_bench(result))
