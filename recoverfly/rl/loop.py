@@ -63,7 +63,7 @@ class TrainLoop:
         from recoverfly.rl.optim import NonFiniteError, clip_and_check
 
         if not torch.isfinite(loss):
-            raise TrainingDiverged(f"loss became {float(loss)}; stopped before the update, last checkpoint kept")
+            raise TrainingDiverged(f"loss became {loss.item()}; stopped before the update, last checkpoint kept")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.dist.all_reduce_grads(self.params)
