@@ -34,6 +34,7 @@ class RunConfig(Section):
     device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1, ...")
     threads: int | None = Field(None, ge=1, description="torch CPU threads; None keeps torch's choice")
     num_workers: int = Field(0, ge=0, description="env worker processes for evaluation and rollouts; 0 = in-process")
+    tensorboard: bool = Field(False, description="also write training scalars for TensorBoard (needs `tensorboard`)")
 
 
 class RecoverflyConfig(Section):

@@ -166,7 +166,8 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
         params = [p for p in policy.parameters() if p.requires_grad and id(p) not in value_ids]
         loop = TrainLoop(policy, out, {"policy": params, "value": []}, {"policy": cfg.bc.lr, "value": 0.0},
                          cfg.bc.weight_decay, cfg.bc.grad_clip, cfg.bc.warmup_steps,
-                         cfg.bc.epochs * steps_per_epoch, cfg.bc.schedule_decay)
+                         cfg.bc.epochs * steps_per_epoch, cfg.bc.schedule_decay,
+                         tensorboard=cfg.run.tensorboard)
         gen = torch.Generator().manual_seed(cfg.run.seed)
         start_epoch = 0
         if loop.has_state():

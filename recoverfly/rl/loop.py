@@ -42,7 +42,7 @@ def seed_everything(seed: int) -> None:
 class TrainLoop:
     def __init__(self, module: torch.nn.Module, out_dir: Path, groups: dict[str, list], lrs: dict[str, float],
                  weight_decay: float, grad_clip: float, warmup: int, total_steps: int, decay: float,
-                 dist: DistContext | None = None) -> None:
+                 dist: DistContext | None = None, tensorboard: bool = False) -> None:
         from recoverfly.rl.optim import build_optimizer
         from recoverfly.rl.schedule import lr_lambda
 
@@ -56,6 +56,7 @@ class TrainLoop:
             self.optimizer, lambda step: lr_lambda(step, total_steps, warmup, decay)
         )
         self.log_lines = 0
+        self._tb = _tensorboard_writer(self.out_dir) if tensorboard and self.dist.is_main else None
 
     # -- one optimiser step -------------------------------------------------------------
     def step(self, loss: torch.Tensor) -> float:
@@ -88,6 +89,16 @@ class TrainLoop:
         with (self.out_dir / LOG_FILE).open("a") as fh:
             fh.write(json.dumps(record, sort_keys=True) + "\n")
         self.log_lines += 1
+        if self._tb is not None:
+            step = self.log_lines
+            for key, value in record.items():
+                if isinstance(value, (int, float)) and not isinstance(value, bool):
+                    self._tb.add_scalar(key, value, step)
+                elif isinstance(value, dict):
+                    for sub, v in value.items():
+                        if isinstance(v, (int, float)):
+                            self._tb.add_scalar(f"{key}/{sub}", v, step)
+            self._tb.flush()
 
     def truncate_log(self, lines: int = 0) -> None:
         """Keep the first `lines` log lines (those of the checkpoint being resumed); 0 starts afresh."""
@@ -144,6 +155,14 @@ class TrainLoop:
         torch.set_rng_state(state["torch_rng"])
         self.truncate_log(state["log_lines"])
         return state["extra"]
+
+
+def _tensorboard_writer(out_dir: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise UserError("run.tensorboard=true needs the tensorboard package: pip install tensorboard") from None
+    return SummaryWriter(log_dir=str(Path(out_dir) / "tensorboard"))
 
 
 def write_json(path: Path, data) -> None:

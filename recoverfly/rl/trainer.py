@@ -195,7 +195,8 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     policy_params = [p for p in policy.parameters() if p.requires_grad and id(p) not in value_ids]
     loop = TrainLoop(policy, out, {"policy": policy_params, "value": value_params},
                      {"policy": cfg.ppo.policy_lr, "value": cfg.ppo.value_lr}, cfg.ppo.weight_decay,
-                     cfg.ppo.grad_clip, cfg.ppo.warmup_steps, cfg.ppo.rollout_epochs, cfg.ppo.schedule_decay, dist)
+                     cfg.ppo.grad_clip, cfg.ppo.warmup_steps, cfg.ppo.rollout_epochs, cfg.ppo.schedule_decay, dist,
+                     tensorboard=cfg.run.tensorboard)
 
     pool = FailurePool(max_attempts=cfg.replay.max_attempts)
     if stage == 2 and (init_dir / POOL_FILE).is_file():

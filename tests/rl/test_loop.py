@@ -48,3 +48,20 @@ def test_state_round_trip_restores_weights_optimiser_and_log(tmp_path):
     lines = (tmp_path / "log.jsonl").read_text().splitlines()
     assert [json.loads(line) for line in lines] == [{"update": 1}]
     assert loop.scheduler.last_epoch == 1
+
+
+def test_tensorboard_without_the_package_is_one_clear_error(tmp_path, monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_tensorboard(name, *args, **kwargs):
+        if name.startswith("torch.utils.tensorboard"):
+            raise ImportError(name)
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_tensorboard)
+    module = torch.nn.Linear(3, 1)
+    with pytest.raises(Exception, match="pip install tensorboard"):
+        TrainLoop(module, tmp_path, {"policy": [module.weight], "value": []}, {"policy": 0.1}, 0.0, 1.0, 0, 10, 0.1,
+                  tensorboard=True)
