@@ -91,7 +91,7 @@ class Collector:
 
     @torch.no_grad()
     def collect(self, next_task: Callable[[], tuple[EpisodeRecord, bool] | None], min_transitions: int,
-                gamma: float, lam: float, on_step: Callable[[int], None] | None = None) -> Rollout:
+                gamma: float, lam: float) -> Rollout:
         """Play episodes until >= min_transitions steps (then finish those in flight)."""
         from recoverfly.policy.decode import act
         from recoverfly.policy.inputs import build_inputs
@@ -130,8 +130,6 @@ class Collector:
             self.timings["policy_s"] += t1 - t0
             self.timings["env_s"] += time.perf_counter() - t1
             steps += len(slots)
-            if on_step:
-                on_step(len(slots))
             for slot in slots:
                 info, traj = infos[slot], open_traj[slot]
                 if info.get("restarted"):  # the worker died: its partial episode is discarded and re-run

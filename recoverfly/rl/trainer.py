@@ -229,7 +229,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
         for epoch in range(start_epoch, cfg.ppo.rollout_epochs):
             t0 = time.perf_counter()
             rollout = collector.collect(source, max(1, cfg.ppo.global_batch // dist.world_size),
-                                        cfg.ppo.gamma, cfg.ppo.lam, on_step=display.steps)
+                                        cfg.ppo.gamma, cfg.ppo.lam)
             t_roll = time.perf_counter() - t0
             outcomes = [o for part in dist.gather(rollout.outcomes) for o in part]
             update_pool(pool, outcomes)
@@ -315,9 +315,6 @@ class _Display:
             self._p.__enter__()
             self._task = self._p.add_task("train", total=self.total, completed=self.done, info="")
         return self
-
-    def steps(self, n: int) -> None:
-        pass
 
     def update(self, record: dict) -> None:
         if self.enabled:
