@@ -16,6 +16,7 @@ from recoverfly.data.episodes import EVAL_SPLITS
 from recoverfly.errors import DataError, UserError
 from recoverfly.eval.agents import Agent, make_agent
 from recoverfly.eval.runner import run_jobs
+from recoverfly.progress import Bars
 
 
 @dataclass
@@ -113,12 +114,14 @@ def evaluate(
             _show(metrics, agent.name)
         return EvalResult(metrics=metrics, out_dir=out_dir)
 
-    with episodes_path.open("a") as fh, _progress(progress, len(jobs), len(have), agent.name) as advance:
+    with episodes_path.open("a") as fh, Bars(progress) as bars:
+        bar = bars.add(f"evaluate {agent.name}", len(jobs), len(have))
+
         def on_result(line: dict) -> None:
             fh.write(json.dumps(line, sort_keys=True) + "\n")
             fh.flush()
             done.append(line)
-            advance()
+            bars.advance(bar)
 
         run_jobs(cfg, agent, todo, on_result)
 
@@ -129,27 +132,6 @@ def evaluate(
     if show:
         _show(metrics, agent.name)
     return EvalResult(metrics=metrics, out_dir=out_dir)
-
-
-class _progress:
-    """A rich progress bar over episodes (a no-op when disabled)."""
-
-    def __init__(self, enabled: bool, total: int, completed: int, name: str) -> None:
-        self.enabled, self.total, self.completed, self.name = enabled, total, completed, name
-
-    def __enter__(self):
-        if not self.enabled:
-            return lambda: None
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
-        self._bar = Progress("[bold]evaluate", "{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-        self._bar.__enter__()
-        task = self._bar.add_task(self.name, total=self.total, completed=self.completed)
-        return lambda: self._bar.advance(task)
-
-    def __exit__(self, *exc) -> None:
-        if self.enabled:
-            self._bar.__exit__(*exc)
 
 
 def _show(metrics: dict, name: str) -> None:

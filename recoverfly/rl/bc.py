@@ -18,6 +18,7 @@ import torch
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.errors import UserError
+from recoverfly.progress import Bars
 from recoverfly.rl.loop import configure_torch, STATE_FILE, TrainLoop, seed_everything, write_json
 from recoverfly.rl.rollout import policy_obs
 
@@ -154,7 +155,7 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
     grammar, pad_id = policy.grammar, policy.tokenizer.pad_token_id
     out.mkdir(parents=True, exist_ok=True)
 
-    with _Progress(progress) as bar:
+    with Bars(progress) as bar:
         task = bar.add("render demonstrations", len(fit_eps) + len(val_eps))
         fit = render_demonstrations(cfg, fit_eps, grammar, pad_id, rng, progress=lambda: bar.advance(task))
         val = render_demonstrations(cfg, val_eps, grammar, pad_id, np.random.default_rng(cfg.run.seed + 1),
@@ -216,29 +217,3 @@ def _evaluate(policy, samples, batch_size: int) -> tuple[float | None, float | N
         sizes.append(len(idx))
     return float(np.average(losses, weights=sizes)), float(np.average(accs, weights=sizes))
 
-
-class _Progress:
-    """Rich progress bars (silent when disabled)."""
-
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled
-
-    def __enter__(self):
-        if self.enabled:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
-            self._p = Progress("{task.description}", BarColumn(), MofNCompleteColumn(), "{task.fields[info]}",
-                               TimeRemainingColumn())
-            self._p.__enter__()
-        return self
-
-    def add(self, name: str, total: int, completed: int = 0):
-        return self._p.add_task(name, total=total, completed=completed, info="") if self.enabled else None
-
-    def advance(self, task, info: str | None = None) -> None:
-        if self.enabled:
-            self._p.update(task, advance=1, **({"info": info} if info else {}))
-
-    def __exit__(self, *exc) -> None:
-        if self.enabled:
-            self._p.__exit__(*exc)

@@ -20,6 +20,7 @@ import torch
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.errors import MissingPrerequisite, UserError
+from recoverfly.progress import Bars
 from recoverfly.rl.distributed import init_distributed
 from recoverfly.rl.loop import configure_torch, LOG_FILE, STATE_FILE, TrainLoop, seed_everything, write_json
 from recoverfly.rl.rollout import Collector, event_counts, mean_or_zero
@@ -224,8 +225,8 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
         if stage == 1 and cfg.replay.enabled and cfg.replay.seed_episodes > 0:
             _seed_pool(cfg, collector, source, pool, dist)
 
-    display = _Display(progress and dist.is_main, cfg.ppo.rollout_epochs, start_epoch, stage)
-    with display:
+    with Bars(progress and dist.is_main) as bars:
+        bar = bars.add(f"stage {stage}", cfg.ppo.rollout_epochs, start_epoch)
         for epoch in range(start_epoch, cfg.ppo.rollout_epochs):
             t0 = time.perf_counter()
             rollout = collector.collect(source, max(1, cfg.ppo.global_batch // dist.world_size),
@@ -253,7 +254,8 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
             loop.log(record)
             loop.save_state({"epoch": epoch + 1, "meta": meta, "source": source.state_dict(), "pool": pool.to_json(),
                              "torch_gen": torch_gen.get_state()})
-            display.update(record)
+            bars.advance(bar, info=f"SR {100 * record['success_rate']:.0f}%  return {record['mean_return']:+.2f}  "
+                                   f"kl_ref {record['kl_ref']:.4f}  pool {record['replay']}")
             if stop_after is not None and epoch + 1 >= stop_after and epoch + 1 < cfg.ppo.rollout_epochs:
                 collector.close()
                 return out
@@ -299,29 +301,3 @@ def _scene_mix(outcomes) -> dict[str, int]:
         mix[o.scene] = mix.get(o.scene, 0) + 1
     return dict(sorted(mix.items()))
 
-
-class _Display:
-    """Rich live progress: epochs, env steps, success rate and return of the last update."""
-
-    def __init__(self, enabled: bool, total: int, done: int, stage: int) -> None:
-        self.enabled, self.total, self.done, self.stage = enabled, total, done, stage
-
-    def __enter__(self):
-        if self.enabled:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
-
-            self._p = Progress(f"[bold]stage {self.stage}", BarColumn(), MofNCompleteColumn(), "{task.fields[info]}",
-                               TimeElapsedColumn())
-            self._p.__enter__()
-            self._task = self._p.add_task("train", total=self.total, completed=self.done, info="")
-        return self
-
-    def update(self, record: dict) -> None:
-        if self.enabled:
-            info = (f"SR {100 * record['success_rate']:.0f}%  return {record['mean_return']:+.2f}  "
-                    f"kl_ref {record.get('kl_ref', 0):.4f}  pool {record['replay']}")
-            self._p.update(self._task, advance=1, info=info)
-
-    def __exit__(self, *exc) -> None:
-        if self.enabled:
-            self._p.__exit__(*exc)
