@@ -59,6 +59,7 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     from recoverfly.rl.loop import TrainLoop, configure_torch
     from recoverfly.rl.ppo import ppo_update
     from recoverfly.rl.rollout import Collector
+    from recoverfly.rl.trainer import reference_fn
     from recoverfly.sim.vector import VectorEnv
 
     configure_torch(cfg.run.threads)
@@ -79,6 +80,7 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     factory = lambda num_envs, episode_source: VectorEnv(cfg, num_envs=num_envs, num_workers=cfg.run.num_workers,
                                                         episode_source=episode_source, scene_lookup=scene_lookup,
                                                         object_builder=object_builder)
+    reference = reference_fn(policy, cfg)
     gen = torch.Generator().manual_seed(0)
     collector = Collector(policy, factory, cfg.ppo.num_envs, cfg.ppo.temperature, gen)
     params = [p for p in policy.parameters() if p.requires_grad]
@@ -91,7 +93,7 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
             t0 = time.perf_counter()
             rollout = collector.collect(next_task, cfg.ppo.global_batch, cfg.ppo.gamma, cfg.ppo.lam)
             t1 = time.perf_counter()
-            ppo_update(policy, rollout, cfg, loop.step, gen, reference=None)
+            ppo_update(policy, rollout, cfg, loop.step, gen, reference=reference)
             update_s += time.perf_counter() - t1
             roll_s += t1 - t0
             steps += len(rollout.transitions)

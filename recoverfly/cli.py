@@ -193,7 +193,7 @@ def evaluate_cmd(
     from recoverfly.eval.evaluate import evaluate
 
     cfg = _load(config, set_, {"eval.split": split, "eval.seeds": _seeds(seeds)})
-    result = evaluate(cfg, policy=policy, out=out, show=not as_json)
+    result = evaluate(cfg, policy=policy, out=out, show=not as_json, progress=not as_json)
     if as_json:
         typer.echo(json.dumps(result.metrics, indent=2))
 

@@ -29,7 +29,10 @@ class PPOConfig(Section):
     schedule_decay: float = Field(0.01, ge=0, le=1)
     level: Literal["token", "sequence"] = "token"
     finetune: Literal["lora", "full"] = "lora"
-    fresh_fraction: float = Field(0.25, gt=0, le=10, description="fresh tasks per stage / training set")
+    fresh_fraction: float | None = Field(
+        None, gt=0, le=10,
+        description="cap on fresh tasks over both stages as a share of the training set (paper 0.25); "
+                    "a stage ends early when its half is used; None: rollout_epochs decide")
     normalize_advantages: bool = True
 
     @model_validator(mode="after")

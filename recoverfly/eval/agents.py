@@ -109,7 +109,7 @@ class PolicyAgent:
         self.name = name or checkpoint.name
         self.fingerprint = fingerprint(checkpoint)  # which training produced it: stale results are refused
         configure_torch(cfg.run.threads)
-        self._policy = load_policy(checkpoint, cfg)
+        self._policy = load_policy(checkpoint, cfg, device=cfg.run.device)
         self._policy.eval()
         self._greedy = cfg.eval.greedy
         self._temperature = cfg.eval.temperature
@@ -161,4 +161,5 @@ def make_agent(cfg: RecoverflyConfig, policy: str | None) -> Agent:
     path = Path(policy)
     if not path.exists():
         raise UserError(f"--policy {policy!r}: not a baseline ({', '.join(BASELINES)}) nor an existing checkpoint directory")
-    return PolicyAgent(cfg, resolve_checkpoint(path, "recoverfly pretrain"), name=path.name)
+    name = path.parent.name if path.name == "policy" else path.name  # RUN/stage1/policy -> stage1
+    return PolicyAgent(cfg, resolve_checkpoint(path, "recoverfly pretrain"), name=name)

@@ -29,6 +29,19 @@ def eval_splits(cfg: RecoverflyConfig) -> list[str]:
     return list(EVAL_SPLITS) if cfg.eval.split == "all" else [cfg.eval.split]
 
 
+def protocol_hash(cfg: RecoverflyConfig) -> str:
+    """What changes an episode's outcome: the world, the events, the prompt and the decoding.
+    Seeds, splits, caps and batch sizes only choose *which* episodes run, so adding a seed
+    extends an evaluation instead of invalidating it."""
+    import hashlib
+
+    e = cfg.eval
+    outcome = {"osr_mode": e.osr_mode, "greedy": e.greedy, "temperature": e.temperature,
+               "fixed_command": e.fixed_command, "start_jitter_m": e.start_jitter_m,
+               "base": cfg.section_hash("sim", "events", "prompt")}
+    return hashlib.sha256(json.dumps(outcome, sort_keys=True).encode()).hexdigest()[:16]
+
+
 def _read_done(path: Path) -> list[dict]:
     """Lines already written; a torn last line (killed mid-write) is dropped and rewritten."""
     if not path.is_file():
@@ -76,7 +89,7 @@ def evaluate(
 ) -> EvalResult:
     """Evaluate one policy on the configured splits and seeds; write episodes.jsonl and metrics.json."""
     from recoverfly.data.prepare import load_dataset
-    from recoverfly.eval.metrics import aggregate
+    from recoverfly.eval.metrics import aggregate, write_metrics
 
     dataset = load_dataset(cfg)
     agent = agent or make_agent(cfg, policy)
@@ -90,7 +103,7 @@ def evaluate(
             "policy": str(policy) if policy else agent.name,
             "policy_config": getattr(agent, "fingerprint", None),
             "data": cfg.section_hash("data"),
-            "protocol": cfg.section_hash("sim", "events", "prompt", "eval"),
+            "protocol": protocol_hash(cfg),
         },
     )
 
@@ -126,9 +139,7 @@ def evaluate(
         run_jobs(cfg, agent, todo, on_result)
 
     metrics = aggregate(done, seeds)
-    tmp = metrics_path.with_name("metrics.json.tmp")
-    tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True))
-    os.replace(tmp, metrics_path)
+    write_metrics(metrics_path, metrics)
     if show:
         _show(metrics, agent.name)
     return EvalResult(metrics=metrics, out_dir=out_dir)

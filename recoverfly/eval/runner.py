@@ -101,12 +101,11 @@ def run_jobs(
             observations, _, _, _, infos = venv.step(actions)
             for slot in slots:
                 info = infos[slot]
-                if info.get("restarted"):
+                if "episode" in info:  # recorded first: a worker may die during the auto-reset
+                    on_result(result_line(finished[slot], info["episode"], info["final_info"]))
+                    played += 1
+                if info.get("restarted"):  # the slot's current episode starts over
                     job = current[slot]
                     if job is not None:
                         agent.begin(slot, jitter_start(job[0], job[1], jitter), job[1])
-                    continue
-                if "episode" in info:
-                    on_result(result_line(finished[slot], info["episode"], info["final_info"]))
-                    played += 1
     return played

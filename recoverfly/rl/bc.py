@@ -40,13 +40,10 @@ def tokenizer_corpus(cfg: RecoverflyConfig, train_episodes) -> list[str]:
 
 
 def build_initial_policy(cfg: RecoverflyConfig, train_episodes):
-    from recoverfly.policy.actions import ActionGrammar
-    from recoverfly.policy.model import VlaPolicy
-    from recoverfly.policy.tokenizer import bind_grammar, build_tokenizer
+    """A fresh policy (or one over `policy.backbone.path`, with that checkpoint's tokenizer)."""
+    from recoverfly.policy.model import build_policy
 
-    grammar = ActionGrammar(cfg.sim.actions)
-    tokenizer = build_tokenizer(tokenizer_corpus(cfg, train_episodes), grammar, cfg.policy.backbone.vocab_size)
-    return VlaPolicy(cfg.policy, tokenizer, bind_grammar(grammar, tokenizer))
+    return build_policy(cfg, tokenizer_corpus(cfg, train_episodes)).to(cfg.run.device)
 
 
 def _recovery_command(ep, k: int, pose, cfg: RecoverflyConfig) -> tuple[float, float, float]:
@@ -112,8 +109,8 @@ def _bc_step(policy, samples, idx, grad: bool):
     from recoverfly.policy.inputs import build_inputs
 
     inputs = build_inputs(policy, [samples[i][0] for i in idx])
-    tokens = torch.tensor([samples[i][1] for i in idx], dtype=torch.long)
-    mask = torch.tensor([samples[i][2] for i in idx], dtype=torch.bool)
+    tokens = torch.tensor([samples[i][1] for i in idx], dtype=torch.long, device=policy.device)
+    mask = torch.tensor([samples[i][2] for i in idx], dtype=torch.bool, device=policy.device)
     with torch.set_grad_enabled(grad):
         out = evaluate_actions(policy, inputs, tokens, mask, temperature=1.0)
     loss = -(out.logprobs * mask).sum() / mask.sum().clamp(min=1)

@@ -18,6 +18,7 @@ import torch.distributed as dist
 class DistContext:
     rank: int = 0
     world_size: int = 1
+    device: str = "cpu"  # this rank's torch device (cuda:LOCAL_RANK under torchrun on GPUs)
 
     @property
     def is_main(self) -> bool:
@@ -49,11 +50,22 @@ class DistContext:
 
 
 def init_distributed(device: str) -> DistContext:
-    """Join the process group when launched by torchrun (WORLD_SIZE > 1), else a single rank."""
+    """Join the process group when launched by torchrun (WORLD_SIZE > 1), else a single rank.
+
+    With `run.device=cuda` each rank takes the GPU of its LOCAL_RANK and nccl; on CPU, gloo.
+    """
+    from recoverfly.errors import ConfigError
+
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"run.device = {device!r} is not allowed: no CUDA device is available here")
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
-        return DistContext()
+        return DistContext(device=device)
+    cuda = device.startswith("cuda")
+    if cuda:
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        torch.cuda.set_device(local)
+        device = f"cuda:{local}"
     if not dist.is_initialized():
-        backend = "nccl" if device.startswith("cuda") and torch.cuda.is_available() else "gloo"
-        dist.init_process_group(backend=backend)
-    return DistContext(rank=dist.get_rank(), world_size=dist.get_world_size())
+        dist.init_process_group(backend="nccl" if cuda else "gloo")
+    return DistContext(rank=dist.get_rank(), world_size=dist.get_world_size(), device=device)

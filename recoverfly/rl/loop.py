@@ -44,7 +44,7 @@ class TrainLoop:
                  weight_decay: float, grad_clip: float, warmup: int, total_steps: int, decay: float,
                  dist: DistContext | None = None, tensorboard: bool = False) -> None:
         from recoverfly.rl.optim import build_optimizer
-        from recoverfly.rl.schedule import lr_lambda
+        from recoverfly.rl.schedule import build_scheduler
 
         self.module = module
         self.out_dir = Path(out_dir)
@@ -52,9 +52,7 @@ class TrainLoop:
         self.grad_clip = grad_clip
         self.params = [p for ps in groups.values() for p in ps]
         self.optimizer = build_optimizer(groups, lrs.get("policy", 0.0), lrs.get("value", 0.0), weight_decay)
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer, lambda step: lr_lambda(step, total_steps, warmup, decay)
-        )
+        self.scheduler = build_scheduler(self.optimizer, total_steps, warmup, decay)
         self.log_lines = 0
         self._tb = _tensorboard_writer(self.out_dir) if tensorboard and self.dist.is_main else None
 
@@ -63,7 +61,9 @@ class TrainLoop:
         """backward -> all-reduce -> clip (NaN/Inf guard) -> step; returns the pre-clip grad norm."""
         from recoverfly.rl.optim import NonFiniteError, clip_and_check
 
-        if not torch.isfinite(loss):
+        # Under torchrun a NaN loss must still reach the all-reduce (no rank may skip a
+        # collective); the NaN gradients it spreads then stop every rank in clip_and_check.
+        if not self.dist.enabled and not torch.isfinite(loss):
             raise TrainingDiverged(f"loss became {loss.item()}; stopped before the update, last checkpoint kept")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -104,10 +104,11 @@ class TrainLoop:
         """Keep the first `lines` log lines (those of the checkpoint being resumed); 0 starts afresh."""
         path = self.out_dir / LOG_FILE
         kept = path.read_text().splitlines(keepends=True)[:lines] if path.is_file() else []
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text("".join(kept))
-        os.replace(tmp, path)
         self.log_lines = len(kept)
+        if self.dist.is_main:
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_text("".join(kept))
+            os.replace(tmp, path)
 
     # -- checkpoints --------------------------------------------------------------------
     def trainable_state(self) -> dict[str, torch.Tensor]:

@@ -35,21 +35,24 @@ def ppo_update(
     """
     from recoverfly.policy.decode import evaluate_actions
     from recoverfly.policy.inputs import build_inputs
-    from recoverfly.rl.losses import clipped_value_loss, exact_kl, explained_variance, ppo_policy_loss
+    from recoverfly.rl.losses import (clipped_value_loss, exact_kl, explained_variance, masked_step_mean,
+                                      ppo_policy_loss)
 
     p = cfg.ppo
     trs = rollout.transitions
     n = len(trs)
-    tokens, masks, old_logp = stack_field(trs, "tokens"), stack_field(trs, "mask"), stack_field(trs, "logprobs")
-    old_values = torch.tensor([t.value for t in trs], dtype=torch.float32)
-    advantages, returns = rollout.advantages, rollout.returns
+    dev = policy.device
+    tokens, masks = stack_field(trs, "tokens").to(dev), stack_field(trs, "mask").to(dev)
+    old_logp = stack_field(trs, "logprobs").to(dev)
+    old_values = torch.tensor([t.value for t in trs], dtype=torch.float32, device=dev)
+    advantages, returns = rollout.advantages.to(dev), rollout.returns.to(dev)
     if p.normalize_advantages and n > 1:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     sums: dict[str, float] = defaultdict(float)
     count = 0
     policy.eval()  # gradients still flow; dropout stays off so the ratio starts at exactly 1
     for _ in range(p.update_epochs):
-        order = torch.randperm(n, generator=generator)
+        order = torch.randperm(n, generator=generator).to(dev)
         for start in range(0, n, p.minibatch):
             idx = order[start:start + p.minibatch]
             inputs = build_inputs(policy, [trs[i].obs for i in idx.tolist()])
@@ -66,8 +69,7 @@ def ppo_update(
             if cfg.kl.enabled and reference is not None:
                 loss = loss + cfg.kl.beta * kl
             grad_norm = optimizer_step(loss)
-            valid = masks[idx]
-            entropy = (out.entropy * valid).sum() / valid.sum().clamp(min=1)
+            entropy = masked_step_mean(out.entropy, masks[idx])  # the 1/M_t average, as the loss
             for key, value in {
                 "loss": loss.item(), "policy_loss": policy_loss.item(), "value_loss": value_loss.item(),
                 "kl_ref": kl.item(), "entropy": entropy.item(), "grad_norm": grad_norm,

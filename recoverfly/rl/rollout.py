@@ -132,8 +132,8 @@ class Collector:
             steps += len(slots)
             for slot in slots:
                 info, traj = infos[slot], open_traj[slot]
-                if info.get("restarted"):  # the worker died: its partial episode is discarded and re-run
-                    open_traj[slot] = []
+                if info.get("restarted") and "episode" not in info:
+                    open_traj[slot] = []  # the worker died mid-episode: the partial episode is re-run
                     continue
                 tr = traj[-1]
                 tr.reward = float(rewards[slot])

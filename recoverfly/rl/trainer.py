@@ -71,8 +71,19 @@ def fingerprint(checkpoint: Path) -> str | None:
 
     for d in (Path(checkpoint), Path(checkpoint).parent):
         if (d / META_FILE).is_file():
-            return json.loads((d / META_FILE).read_text()).get("config")
+            done = json.loads((d / META_FILE).read_text())
+            return done.get("fingerprint", done.get("config"))
     return None
+
+
+def finish_meta(out: Path, meta: dict) -> None:
+    """Mark a stage complete; its fingerprint covers its config *and* what it started from,
+    so retraining anything upstream makes everything downstream stale."""
+    import hashlib
+    import json
+
+    chain = hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:16]
+    write_json(Path(out) / META_FILE, {**meta, "complete": True, "fingerprint": chain})
 
 
 def state_meta(out: Path) -> dict | None:
@@ -89,19 +100,27 @@ def state_meta(out: Path) -> dict | None:
 class TaskSource:
     """Fresh tasks from the scene sampler, replays from the failure pool, mixed at ratio eta."""
 
-    def __init__(self, cfg: RecoverflyConfig, episodes: dict, sampler, pool, rng: np.random.Generator) -> None:
+    def __init__(self, cfg: RecoverflyConfig, episodes: dict, sampler, pool, rng: np.random.Generator,
+                 fresh_cap: int | None = None) -> None:
         from recoverfly.rl.replay import EpisodeMixer
 
         self.episodes, self.sampler, self.pool, self.rng = episodes, sampler, pool, rng
         self.mixer = EpisodeMixer(cfg.replay.eta if cfg.replay.enabled else 0.0)
+        self.fresh_cap = fresh_cap
         self.fresh = 0
         self.replays = 0
+
+    @property
+    def exhausted(self) -> bool:
+        return self.fresh_cap is not None and self.fresh >= self.fresh_cap
 
     def next_fresh(self):
         self.fresh += 1
         return self.episodes[self.sampler.next(self.rng)], False
 
     def __call__(self):
+        if self.exhausted:
+            return None
         if self.mixer.next(self.pool.has_active()) == "replay":
             self.replays += 1
             return self.episodes[self.pool.sample(1, self.rng)[0]], True
@@ -178,18 +197,19 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     dist = init_distributed(cfg.run.device)
     configure_torch(cfg.run.threads)
     out.mkdir(parents=True, exist_ok=True)
-    seed = cfg.run.seed + 1000 * stage + dist.rank
-    seed_everything(seed)
+    base_seed = cfg.run.seed + 1000 * stage
+    seed_everything(base_seed)  # the same on every rank: identical weights, incl. the LoRA init
     dataset = load_dataset(cfg)
     train_eps = dataset.split("train")
     episodes = {ep.id: ep for ep in train_eps}
 
-    policy = load_policy(start, cfg)
+    policy = load_policy(start, cfg, device=dist.device)
     if cfg.ppo.finetune == "lora":
         enable_lora(policy, cfg.policy.lora)
     else:
         for p in policy.parameters():
             p.requires_grad_(True)
+    seed = base_seed + dist.rank  # each rank collects its own rollouts
     reference = reference_fn(policy, cfg)
     value_params = list(policy.value_head.parameters())
     value_ids = {id(p) for p in value_params}
@@ -200,9 +220,11 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
                      tensorboard=cfg.run.tensorboard)
 
     pool = FailurePool(max_attempts=cfg.replay.max_attempts)
-    if stage == 2 and (init_dir / POOL_FILE).is_file():
-        pool = FailurePool.load(init_dir / POOL_FILE, max_attempts=cfg.replay.max_attempts)
-    source = TaskSource(cfg, episodes, make_sampler_for(cfg, sampler_name, train_eps), pool, np.random.default_rng(seed))
+    carried = [d / POOL_FILE for d in (start, start.parent) if (d / POOL_FILE).is_file()]
+    if stage == 2 and carried:
+        pool = FailurePool.load(carried[0], max_attempts=cfg.replay.max_attempts)
+    source = TaskSource(cfg, episodes, make_sampler_for(cfg, sampler_name, train_eps), pool, np.random.default_rng(seed),
+                        fresh_cap=_fresh_cap(cfg, len(train_eps), dist.world_size))
     torch_gen = torch.Generator().manual_seed(seed)
     factory = venv_factory or (lambda num_envs, episode_source: VectorEnv(
         cfg, num_envs=num_envs, num_workers=cfg.run.num_workers, episode_source=episode_source))
@@ -212,14 +234,15 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     if loop.has_state():
         if not resume:
             raise UserError(f"{out} holds an interrupted run: pass --resume to continue it, or delete the directory")
-        extra = loop.load_state()
-        if extra["meta"] != meta:
+        if state_meta(out) != meta:
             raise UserError(f"{out}: the interrupted run used another config or init policy; delete it to restart")
+        extra = loop.load_state()
         start_epoch = extra["epoch"]
-        source.load_state_dict(extra["source"])
+        mine = extra["ranks"][dist.rank]  # each rank continues its own streams
+        source.load_state_dict(mine["source"])
         pool = FailurePool.from_json(extra["pool"], max_attempts=cfg.replay.max_attempts)
         source.pool = pool
-        torch_gen.set_state(extra["torch_gen"])
+        torch_gen.set_state(mine["torch_gen"])
     else:
         loop.truncate_log(0)
         if stage == 1 and cfg.replay.enabled and cfg.replay.seed_episodes > 0:
@@ -252,19 +275,20 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
                 **metrics, **lrs,
             }
             loop.log(record)
-            loop.save_state({"epoch": epoch + 1, "meta": meta, "source": source.state_dict(), "pool": pool.to_json(),
-                             "torch_gen": torch_gen.get_state()})
+            ranks = dist.gather({"source": source.state_dict(), "torch_gen": torch_gen.get_state()})
+            loop.save_state({"epoch": epoch + 1, "meta": meta, "pool": pool.to_json(), "ranks": ranks})
             bars.advance(bar, info=f"SR {100 * record['success_rate']:.0f}%  return {record['mean_return']:+.2f}  "
                                    f"kl_ref {record['kl_ref']:.4f}  pool {record['replay']}")
             if stop_after is not None and epoch + 1 >= stop_after and epoch + 1 < cfg.ppo.rollout_epochs:
                 collector.close()
                 return out
+            if all(dist.gather(source.exhausted)):  # the fresh-task budget of this stage is used
+                break
     collector.close()
     if dist.is_main:
         pool.save(out / POOL_FILE)
-        final = merge_lora(policy) if policy.has_adapter else policy
-        save_policy(final, out / POLICY_DIR, extra={"stage": stage, "init": str(start)})
-        write_json(out / META_FILE, {**meta, "complete": True})
+        save_policy(merge_lora(policy), out / POLICY_DIR, extra={"stage": stage, "init": str(start)})
+        finish_meta(out, meta)
     dist.barrier()
     return out
 
@@ -284,6 +308,16 @@ def _seed_pool(cfg: RecoverflyConfig, collector: Collector, source: TaskSource, 
     outcomes = [o for part in dist.gather(rollout.outcomes) for o in part]
     update_pool(pool, outcomes)
     source.fresh = 0  # seeding is not part of the training budget
+
+
+def _fresh_cap(cfg: RecoverflyConfig, n_train: int, world_size: int) -> int | None:
+    """This rank's fresh tasks for one stage: the paper's budget split over stages and ranks."""
+    from recoverfly.rl.curriculum import fresh_task_budget
+
+    if cfg.ppo.fresh_fraction is None:
+        return None
+    stages = 1 if cfg.curriculum.stage2 is None else 2
+    return max(1, fresh_task_budget(n_train, cfg.ppo.fresh_fraction) // (stages * world_size))
 
 
 def _even_out(rollout, dist) -> None:

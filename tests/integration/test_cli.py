@@ -56,7 +56,7 @@ def test_evaluate_baselines_json_and_resume(tiny_run, tmp_path):
     out = tmp_path / "expert"
     res = run("evaluate", "-c", "tiny", *sets(overrides), "--policy", "expert", "--split", "seen", "--out", str(out), "--json")
     assert res.exit_code == 0, res.output
-    metrics = json.loads(res.stdout[res.stdout.index("{"):])
+    metrics = json.loads(res.stdout)  # --json prints only the metrics (no progress bar)
     assert set(metrics) == {"seen"} and metrics["seen"]["full"]["SR"] == 100.0
     lines = (out / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == cfg.eval.max_episodes * len(cfg.eval.seeds)

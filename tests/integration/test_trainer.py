@@ -102,3 +102,23 @@ def test_torchrun_two_processes(tiny_run, tmp_path):
     (rec,) = log_lines(tmp_path / "ddp")
     assert rec["episodes"] >= 2 * 2  # both ranks' episodes were gathered
     assert (tmp_path / "ddp" / "policy").is_dir()
+
+
+def test_fresh_task_budget_ends_the_stage_early(tiny_run, tmp_path):
+    cfg = cfg_with(tiny_run, "ppo.fresh_fraction=0.05", "ppo.rollout_epochs=5", "replay.enabled=false")
+    out = train_stage(cfg, 1, out=tmp_path / "s1", progress=False)
+    lines = log_lines(out)
+    n_train = sum(1 for _ in (cfg.data_dir / "train.jsonl").open())
+    cap = max(1, round(n_train * 0.05) // 2)
+    assert lines[-1]["fresh_tasks"] == cap and len(lines) < 5
+    assert (out / "policy").is_dir()
+
+
+def test_fingerprint_chains_upstream_changes(tmp_path):
+    from recoverfly.rl.trainer import finish_meta, fingerprint
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    finish_meta(a, {"stage": 2, "config": "same", "init_config": "stage1-v1"})
+    finish_meta(b, {"stage": 2, "config": "same", "init_config": "stage1-v2"})
+    assert fingerprint(a) != fingerprint(b)  # a retrained stage 1 makes stage 2's outputs stale
