@@ -7,7 +7,6 @@ on it.
 
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import yaml
 
 from recoverfly.config import PRESETS_DIR, RecoverflyConfig
 from recoverfly.errors import ConfigError, MissingPrerequisite, UserError
+from recoverfly.io import write_json
 
 STUDIES_DIR = PRESETS_DIR / "studies"
 BASELINES = ("expert", "random", "fixed")
@@ -84,21 +84,16 @@ def run_study(cfg: RecoverflyConfig, study: str) -> Path:
         vcfg = cfg.with_overrides({**variant["set"], "run.dir": str(vdir), "data.dir": str(cfg.data_dir)})
         final = train_stages(vcfg, vdir, init)
         evaluate_fresh(vcfg, str(final), vdir / "eval" / "final")
-    tmp = study_dir / "study.json.tmp"
-    tmp.write_text(json.dumps({"study": study, "variants": [
-        {k: v[k] for k in ("name", "label", "components")} for v in spec["variants"]]}, indent=2))
-    tmp.replace(study_dir / "study.json")
+    write_json(study_dir / "study.json", {"study": study, "variants": [
+        {k: v[k] for k in ("name", "label", "components")} for v in spec["variants"]]})
     build_report(cfg, study, [study_dir], study_dir / "report")
     return study_dir
-
-
-REPORT_KINDS = ("main", "ablations", "sampling", "replay", "ppo", "all")
 
 
 def build_report(cfg: RecoverflyConfig, kind: str, run_dirs: list[Path], out: Path | None,
                  console=None) -> list[Path]:
     """Write the report; with no run directories, read the preset's default locations."""
-    from recoverfly.report.build import report
+    from recoverfly.report.build import REPORT_KINDS, report
 
     if kind not in REPORT_KINDS:
         raise UserError(f"report {kind!r}: allowed kinds are {', '.join(REPORT_KINDS)}")

@@ -17,6 +17,7 @@ from recoverfly.errors import DataError, UserError
 from recoverfly.eval.agents import Agent, make_agent
 from recoverfly.eval.runner import run_jobs
 from recoverfly.progress import Bars
+from recoverfly.io import write_json
 
 
 @dataclass
@@ -74,9 +75,7 @@ def _check_meta(out_dir: Path, meta: dict) -> None:
                 "use another --out or delete that directory"
             )
         return
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True))
-    os.replace(tmp, path)
+    write_json(path, meta)
 
 
 def evaluate(

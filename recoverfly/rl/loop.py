@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from recoverfly.errors import UserError
+from recoverfly.io import write_json  # noqa: F401 (bc and trainer import it from here)
 from recoverfly.rl.distributed import DistContext
 
 STATE_FILE = "train_state.pt"
@@ -166,7 +167,3 @@ def _tensorboard_writer(out_dir: Path):
     return SummaryWriter(log_dir=str(Path(out_dir) / "tensorboard"))
 
 
-def write_json(path: Path, data) -> None:
-    tmp = Path(path).with_name(Path(path).name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True))
-    os.replace(tmp, path)
