@@ -148,30 +148,24 @@ def train_cmd(
     _train(stage, config, set_, init, out, resume)
 
 
-@app.command("train-stage1")
-@user_errors
-def train_stage1_cmd(
-    config: Optional[str] = ConfigOpt,
-    set_: Optional[list[str]] = SetOpt,
-    init: Optional[Path] = InitOpt,
-    out: Optional[Path] = OutOpt,
-    resume: bool = ResumeOpt,
-) -> None:
-    """Alias of `train --stage 1`."""
-    _train(1, config, set_, init, out, resume)
+def _stage_alias(stage: int) -> Callable:
+    """`train-stage1` / `train-stage2`: `train --stage N` with the stage fixed."""
+
+    def alias(
+        config: Optional[str] = ConfigOpt,
+        set_: Optional[list[str]] = SetOpt,
+        init: Optional[Path] = InitOpt,
+        out: Optional[Path] = OutOpt,
+        resume: bool = ResumeOpt,
+    ) -> None:
+        _train(stage, config, set_, init, out, resume)
+
+    alias.__doc__ = f"Alias of `train --stage {stage}`."
+    return user_errors(alias)
 
 
-@app.command("train-stage2")
-@user_errors
-def train_stage2_cmd(
-    config: Optional[str] = ConfigOpt,
-    set_: Optional[list[str]] = SetOpt,
-    init: Optional[Path] = InitOpt,
-    out: Optional[Path] = OutOpt,
-    resume: bool = ResumeOpt,
-) -> None:
-    """Alias of `train --stage 2`."""
-    _train(2, config, set_, init, out, resume)
+app.command("train-stage1")(_stage_alias(1))
+app.command("train-stage2")(_stage_alias(2))
 
 
 # -- evaluation ------------------------------------------------------------------------

@@ -19,7 +19,7 @@ import torch
 from recoverfly.config import RecoverflyConfig
 from recoverfly.errors import UserError
 from recoverfly.progress import Bars
-from recoverfly.rl.loop import configure_torch, STATE_FILE, TrainLoop, seed_everything, write_json
+from recoverfly.rl.loop import STATE_FILE, TrainLoop, configure_torch, seed_everything, state_meta, write_json
 from recoverfly.rl.rollout import policy_obs
 
 DIRECTION_PHRASES = ("straight ahead", "forward-right", "to your right", "to your right rear",
@@ -126,7 +126,7 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
     from recoverfly.data.prepare import load_dataset
     from recoverfly.policy.checkpoint import save_policy
     from recoverfly.policy.model import enable_lora, merge_lora
-    from recoverfly.rl.trainer import META_FILE, POLICY_DIR, is_complete, state_meta
+    from recoverfly.rl.trainer import META_FILE, POLICY_DIR, is_complete
 
     out = Path(out) if out else cfg.run_dir / "init"
     meta = {"stage": 0, "config": cfg.section_hash("run", "data", "sim", "events", "prompt", "policy", "bc")}
@@ -168,16 +168,10 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
                          tensorboard=cfg.run.tensorboard)
         gen = torch.Generator().manual_seed(cfg.run.seed)
         start_epoch = 0
-        if loop.has_state():
-            if not resume:
-                raise UserError(f"{out} holds an interrupted pretrain: pass --resume to continue it, or delete it")
-            if state_meta(out) != meta:
-                raise UserError(f"{out}: the interrupted pretrain used another config; delete it to restart")
-            extra = loop.load_state()
+        extra = loop.resume_or_start(resume, meta, "pretrain")
+        if extra is not None:
             start_epoch = extra["epoch"]
             gen.set_state(extra["gen"])
-        else:
-            loop.truncate_log(0)
         train_task = bar.add("behaviour cloning", cfg.bc.epochs * steps_per_epoch, start_epoch * steps_per_epoch)
         for epoch in range(start_epoch, cfg.bc.epochs):
             t0, losses, accs = time.perf_counter(), [], []

@@ -137,6 +137,22 @@ class TrainLoop:
     def has_state(self) -> bool:
         return (self.out_dir / STATE_FILE).is_file()
 
+    def resume_or_start(self, resume: bool, meta: dict, what: str) -> dict | None:
+        """The saved extra state of an interrupted run (None: a fresh start, log cleared).
+
+        An interrupted run is continued only with --resume and only if it was started with
+        the same meta (config and start policy); otherwise one clear error says what to do.
+        """
+        if not self.has_state():
+            self.truncate_log(0)
+            return None
+        if not resume:
+            raise UserError(f"{self.out_dir} holds an interrupted {what}: pass --resume to continue it, or delete it")
+        if state_meta(self.out_dir) != meta:
+            raise UserError(f"{self.out_dir}: the interrupted {what} used another config or start policy; "
+                            "delete it to restart")
+        return self.load_state()
+
     def load_state(self) -> dict:
         path = self.out_dir / STATE_FILE
         try:
@@ -157,6 +173,17 @@ class TrainLoop:
         torch.set_rng_state(state["torch_rng"])
         self.truncate_log(state["log_lines"])
         return state["extra"]
+
+
+def state_meta(out_dir: Path) -> dict | None:
+    """The meta of an interrupted run in `out_dir`, or None."""
+    path = Path(out_dir) / STATE_FILE
+    if not path.is_file():
+        return None
+    try:
+        return torch.load(path, weights_only=False)["extra"]["meta"]
+    except Exception:
+        return {"unreadable": True}
 
 
 def _tensorboard_writer(out_dir: Path):

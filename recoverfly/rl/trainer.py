@@ -22,7 +22,8 @@ from recoverfly.config import RecoverflyConfig
 from recoverfly.errors import MissingPrerequisite, UserError
 from recoverfly.progress import Bars
 from recoverfly.rl.distributed import init_distributed
-from recoverfly.rl.loop import configure_torch, LOG_FILE, STATE_FILE, TrainLoop, seed_everything, write_json
+from recoverfly.rl.loop import (LOG_FILE, STATE_FILE, TrainLoop, configure_torch, seed_everything, state_meta,
+                                write_json)
 from recoverfly.rl.rollout import Collector, event_counts, mean_or_zero
 
 POLICY_DIR = "policy"
@@ -84,17 +85,6 @@ def finish_meta(out: Path, meta: dict) -> None:
 
     chain = hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:16]
     write_json(Path(out) / META_FILE, {**meta, "complete": True, "fingerprint": chain})
-
-
-def state_meta(out: Path) -> dict | None:
-    """The meta of an interrupted run in `out`, or None."""
-    path = Path(out) / STATE_FILE
-    if not path.is_file():
-        return None
-    try:
-        return torch.load(path, weights_only=False)["extra"]["meta"]
-    except Exception:
-        return {"unreadable": True}
 
 
 class TaskSource:
@@ -231,22 +221,16 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     collector = Collector(policy, factory, cfg.ppo.num_envs, cfg.ppo.temperature, torch_gen)
 
     start_epoch = 0
-    if loop.has_state():
-        if not resume:
-            raise UserError(f"{out} holds an interrupted run: pass --resume to continue it, or delete the directory")
-        if state_meta(out) != meta:
-            raise UserError(f"{out}: the interrupted run used another config or init policy; delete it to restart")
-        extra = loop.load_state()
+    extra = loop.resume_or_start(resume, meta, f"stage-{stage} run")
+    if extra is not None:
         start_epoch = extra["epoch"]
         mine = extra["ranks"][dist.rank]  # each rank continues its own streams
         source.load_state_dict(mine["source"])
         pool = FailurePool.from_json(extra["pool"], max_attempts=cfg.replay.max_attempts)
         source.pool = pool
         torch_gen.set_state(mine["torch_gen"])
-    else:
-        loop.truncate_log(0)
-        if stage == 1 and cfg.replay.enabled and cfg.replay.seed_episodes > 0:
-            _seed_pool(cfg, collector, source, pool, dist)
+    elif stage == 1 and cfg.replay.enabled and cfg.replay.seed_episodes > 0:
+        _seed_pool(cfg, collector, source, pool, dist)
 
     with Bars(progress and dist.is_main) as bars:
         bar = bars.add(f"stage {stage}", cfg.ppo.rollout_epochs, start_epoch)
