@@ -48,6 +48,7 @@ def test_overrides_are_typed():
         (["ppo.level=word"], "ppo.level = 'word' is not allowed"),
         (["noequals"], "expected section.key=value"),
         (["ppo.clip.x=1"], "'ppo.clip' is not a section"),
+        (["data.distractor_radius_m=[5,30]"], "data.distractor_radius_m must start beyond events.success_radius"),
     ],
 )
 def test_bad_overrides_name_key_and_value(override, expected):

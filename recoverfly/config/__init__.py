@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, model_validator
 
 from recoverfly.config.base import Section
 from recoverfly.config.data import DataConfig, EvalConfig
@@ -54,6 +54,14 @@ class RecoverflyConfig(Section):
     replay: ReplayConfig = ReplayConfig()
     curriculum: CurriculumConfig = CurriculumConfig()
     kl: KLConfig = KLConfig()
+
+    @model_validator(mode="after")
+    def _distractors_outside_success(self) -> "RecoverflyConfig":
+        # A distractor inside the success radius would make landing by it a success.
+        if self.data.distractor_radius_m[0] <= self.events.success_radius:
+            raise ValueError(f"data.distractor_radius_m must start beyond events.success_radius "
+                             f"({self.events.success_radius} m), got {self.data.distractor_radius_m[0]}")
+        return self
 
     # -- derived locations -------------------------------------------------------------
     @property
@@ -193,6 +201,8 @@ def _format_error(exc: ValidationError, raw: dict[str, Any], source: str) -> str
         near = difflib.get_close_matches(str(err["loc"][-1]), allowed, n=1)
         hint = f" (did you mean {near[0]!r}?)" if near else ""
         return f"{source}: unknown key {loc!r}{hint}; allowed: {', '.join(allowed)}"
+    if not loc:  # a rule across sections: the message names the keys
+        return f"{source}: {err['msg'].removeprefix('Value error, ')}"
     value = err.get("input")
     return f"{source}: {loc} = {value!r} is not allowed: {err['msg']}"
 

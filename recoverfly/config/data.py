@@ -35,7 +35,9 @@ class DataConfig(Section):
     land_altitude_m: tuple[float, float] = Field((8.0, 12.0), description="altitude of the expert's LAND")
     land_offset_m: tuple[float, float] = Field((4.0, 8.0), description="horizontal LAND offset from the target")
     distractors: tuple[int, int] = Field((2, 4), description="distractor count range per episode")
-    distractor_radius_m: tuple[float, float] = Field((6.0, 25.0), description="distractor distance from the target")
+    distractor_radius_m: tuple[float, float] = Field(
+        (26.0, 45.0), description="distractor distance from the target: beyond the success radius (events."
+                                  "success_radius), so landing by the wrong object fails and the description matters")
     # Easy share per split: the paper's test splits (783/1418, 561/958, 209/629); train like test-seen.
     easy_fraction: tuple[float, float, float, float] = Field(
         (0.5522, 0.5522, 0.5856, 0.3323), description="easy share of train, test-seen, test-unseen-map, test-unseen-object"

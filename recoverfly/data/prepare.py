@@ -26,7 +26,9 @@ from recoverfly.errors import DataError, MissingPrerequisite
 from recoverfly.sim.objects import COLOURS, SIZES, TRAIN_CATEGORIES, UNSEEN_CATEGORIES
 from recoverfly.sim.scene import scene_catalogue, get_scene
 
-GENERATOR_VERSION = 2  # 2: the expert faces the target before landing
+# 2: the expert faces the target before landing; 3: distractors beyond the success radius,
+# unseen-map scenes in styles of their own.
+GENERATOR_VERSION = 3
 MANIFEST = "manifest.json"
 
 

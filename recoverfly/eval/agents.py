@@ -113,18 +113,24 @@ class PolicyAgent:
         self._policy.eval()
         self._greedy = cfg.eval.greedy
         self._temperature = cfg.eval.temperature
-        self._generator = torch.Generator().manual_seed(cfg.run.seed)
+        self._generators: dict[int, torch.Generator] = {}
 
     def begin(self, slot: int, episode: EpisodeRecord, seed: int) -> None:
+        """Sampled decoding draws from a generator of its own per (episode, seed), so the result
+        does not depend on the batch size, the slot, or an interrupted-and-resumed evaluation."""
+        import torch
+
         if not self._greedy:
-            self._generator.manual_seed(seed)
+            key = np.random.SeedSequence([seed, zlib.crc32(episode.id.encode())]).generate_state(1)[0]
+            self._generators[slot] = torch.Generator().manual_seed(int(key))
 
     def act(self, slots: list[int], observations: list[dict]) -> list[dict]:
         from recoverfly.policy.decode import act
         from recoverfly.policy.inputs import build_inputs
 
         inputs = build_inputs(self._policy, observations)
-        out = act(self._policy, inputs, greedy=self._greedy, temperature=self._temperature, generator=self._generator)
+        generators = None if self._greedy else [self._generators[s] for s in slots]
+        out = act(self._policy, inputs, greedy=self._greedy, temperature=self._temperature, generator=generators)
         return out.actions
 
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from recoverfly.policy.decode import act, generate_tokens
+from recoverfly.policy.decode import act, eval_mode, generate_tokens, prefill
 from recoverfly.policy.inputs import build_inputs
 from recoverfly.policy.model import build_policy
 from recoverfly.policy.tokenizer import DIRECTION_PHRASES
@@ -49,6 +49,11 @@ def _time_ms(fn: Callable[[], Any], repeats: int, warmup: int = 2) -> float:
     return 1000.0 * float(np.min(times))  # min: the least disturbed run on a shared CPU
 
 
+def _prefill_only(policy, inputs) -> None:
+    with eval_mode(policy):
+        prefill(policy, inputs)
+
+
 def bench_policy(cfg: Any, batches: Sequence[int] = (1, 8, 16, 32), repeats: int = 10) -> dict[str, Any]:
     """ms per policy step for each batch size, ours vs generate(), and greedy agreement."""
     if cfg.run.threads:
@@ -63,8 +68,11 @@ def bench_policy(cfg: Any, batches: Sequence[int] = (1, 8, 16, 32), repeats: int
         theirs_tokens = generate_tokens(policy, inputs, greedy=True)
         ours = _time_ms(lambda: act(policy, inputs, greedy=True), repeats)
         theirs = _time_ms(lambda: generate_tokens(policy, inputs, greedy=True), repeats)
+        shared = _time_ms(lambda: _prefill_only(policy, inputs), repeats)
         rows[str(b)] = {
             "ours_ms": round(ours, 3), "generate_ms": round(theirs, 3), "speedup": round(theirs / ours, 2),
+            # vision + prefill, which any decoder pays: generate_ms / prefill_ms bounds the speedup
+            "prefill_ms": round(shared, 3), "speedup_bound": round(theirs / shared, 2),
             "greedy_identical": bool(torch.equal(ours_tokens, theirs_tokens)),
         }
     targets = {}
@@ -83,10 +91,14 @@ def format_bench(result: dict[str, Any]) -> str:
     lines = [
         f"policy step on {result['device']} ({result['threads']} threads), {result['parameters']:,} parameters, "
         f"{result['image_size']} px, {result['visual_tokens']} visual tokens",
-        f"{'batch':>5} {'ours ms':>9} {'generate ms':>12} {'speedup':>8} {'greedy same':>12}",
+        f"{'batch':>5} {'ours ms':>9} {'generate ms':>12} {'speedup':>8} {'greedy same':>12} {'prefill ms':>11} "
+        f"{'bound':>7}",
     ]
     for b, r in result["batches"].items():
-        lines.append(f"{b:>5} {r['ours_ms']:>9.2f} {r['generate_ms']:>12.2f} {r['speedup']:>7.2f}x {str(r['greedy_identical']):>12}")
+        lines.append(f"{b:>5} {r['ours_ms']:>9.2f} {r['generate_ms']:>12.2f} {r['speedup']:>7.2f}x "
+                     f"{str(r['greedy_identical']):>12} {r['prefill_ms']:>11.2f} {r['speedup_bound']:>6.2f}x")
+    lines.append("bound = generate ms / prefill ms: the most any decoder that runs the same vision encoder "
+                 "and prefill can gain")
     for name, ok in result["targets"].items():
         lines.append(f"target {name}: {'met' if ok else 'NOT met'}")
     return "\n".join(lines)

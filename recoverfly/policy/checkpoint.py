@@ -78,6 +78,12 @@ def read_extra(directory: str | Path) -> dict[str, Any]:
     return json.loads((Path(directory) / "extra.json").read_text())
 
 
+def is_checkpoint(directory: str | Path) -> bool:
+    """Whether `directory` holds a complete checkpoint (its manifest and every file)."""
+    d = Path(directory)
+    return (d / "manifest.json").is_file() and all((d / f).exists() for f in FILES)
+
+
 def _check_complete(d: Path) -> None:
     if not d.is_dir():
         raise CheckpointError(f"policy checkpoint {str(d)!r} does not exist")

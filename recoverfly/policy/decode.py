@@ -20,7 +20,7 @@ forward; its log-prob is 0 and it is outside the decision mask.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -105,27 +105,49 @@ def _finish(policy: VlaPolicy, tokens: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
+def prefill(policy: VlaPolicy, inputs: PolicyInputs, decoder=None):
+    """Vision encoder + one pass over visual and prompt tokens, filling a KV cache.
+
+    Returns the last prompt token's hidden state, the attention mask, the position ids and the
+    cache. Every decoder (ours and `generate()`) pays this cost once per step."""
+    decoder = decoder or policy.decoder()
+    embeds, mask = prefix_embeddings(policy, inputs)
+    pos = position_ids_from_mask(mask)
+    cache = DynamicCache(config=policy.backbone.config)
+    h = decoder(inputs_embeds=embeds, attention_mask=mask, position_ids=pos, cache=cache,
+                use_cache=True).last_hidden_state[:, -1]
+    return h, mask, pos, cache
+
+
+def _sample(probs: torch.Tensor, generator: torch.Generator | Sequence[torch.Generator] | None) -> torch.Tensor:
+    """One draw per row: from one shared generator, or from one generator per row (so that a
+    row's draws do not depend on which other rows share its batch)."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
+    return torch.cat([torch.multinomial(p[None], 1, generator=g) for p, g in zip(probs, generator, strict=True)]
+                     ).squeeze(-1)
+
+
+@torch.no_grad()
 def act(policy: VlaPolicy, inputs: PolicyInputs, greedy: bool = False, temperature: float = 1.0,
-        generator: torch.Generator | None = None) -> ActOutput:
-    """One policy step for a batch: prefill with KV cache, then the action tokens under the grammar."""
+        generator: torch.Generator | Sequence[torch.Generator] | None = None) -> ActOutput:
+    """One policy step for a batch: prefill with KV cache, then the action tokens under the grammar.
+
+    `generator` is one generator for the batch or one per row (see `_sample`)."""
     with eval_mode(policy):
-        embeds, mask = prefix_embeddings(policy, inputs)
-        b = embeds.shape[0]
-        pos = position_ids_from_mask(mask)
-        cache = DynamicCache(config=policy.backbone.config)
         decoder = policy.decoder()
-        h = decoder(inputs_embeds=embeds, attention_mask=mask, position_ids=pos, cache=cache,
-                    use_cache=True).last_hidden_state[:, -1]
+        h, mask, pos, cache = prefill(policy, inputs, decoder)
+        b = h.shape[0]
         values = policy.value(h)
         next_pos = pos[:, -1:] + 1
-        tokens = torch.full((b, K_MAX), policy.tokenizer.pad_token_id, dtype=torch.long, device=embeds.device)
-        logps = torch.zeros(b, K_MAX, device=embeds.device)
+        tokens = torch.full((b, K_MAX), policy.tokenizer.pad_token_id, dtype=torch.long, device=h.device)
+        logps = torch.zeros(b, K_MAX, device=h.device)
         for k in range(N_DECISIONS):
             logp = masked_log_probs(policy.action_logits(h), policy.position_masks[k].expand(b, -1), temperature)
             if greedy:
                 a = logp.argmax(-1)
             else:
-                a = torch.multinomial(logp.exp(), 1, generator=generator).squeeze(-1)
+                a = _sample(logp.exp(), generator)
             logps[:, k] = logp.gather(1, a[:, None]).squeeze(1)
             tokens[:, k] = policy.action_ids[a]
             if k < N_DECISIONS - 1:
@@ -134,7 +156,7 @@ def act(policy: VlaPolicy, inputs: PolicyInputs, greedy: bool = False, temperatu
                             position_ids=next_pos, cache=cache, use_cache=True).last_hidden_state[:, -1]
                 next_pos = next_pos + 1
         tokens = _finish(policy, tokens)
-        dmask = torch.zeros(b, K_MAX, dtype=torch.bool, device=embeds.device)
+        dmask = torch.zeros(b, K_MAX, dtype=torch.bool, device=h.device)
         dmask[:, :N_DECISIONS] = True
         actions = [policy.grammar.decode(row) for row in tokens.cpu()]
     return ActOutput(tokens, dmask, logps, values, actions)

@@ -33,18 +33,13 @@ POOL_FILE = "replay_pool.json"
 
 def resolve_checkpoint(path: Path, command: str) -> Path:
     """A stage directory (holding `policy/`) or a policy directory itself."""
+    from recoverfly.policy.checkpoint import is_checkpoint
+
     path = Path(path)
     for candidate in (path / POLICY_DIR, path):
         if is_checkpoint(candidate):
             return candidate
     raise MissingPrerequisite(f"no policy checkpoint at {path}: run `{command}` first")
-
-
-def is_checkpoint(path: Path) -> bool:
-    from recoverfly.policy.checkpoint import FILES
-
-    path = Path(path)
-    return (path / "manifest.json").is_file() and all((path / f).exists() for f in FILES)
 
 
 def stage_dirs(cfg: RecoverflyConfig, stage: int, init: Path | None, out: Path | None) -> tuple[Path, Path]:

@@ -3,6 +3,11 @@
 The bare render is the two getCameraImage calls alone, replayed at every pose the env rendered
 (steps and resets) in the last episode's world, so step/bare = env time / bare render time. Targets (printed,
 not asserted): step <= 1.25 x bare render, 2 workers >= 1.7 x one env.
+
+The machine's own ceiling is measured in the same run: as many independent processes as
+workers, each stepping its own env with no IPC at all, started together. Their summed rate over
+one env's rate is what the cores give (shared caches, memory bandwidth, SMT siblings); the
+VectorEnv cannot beat it, and `vector / ceiling` is the share of it that the IPC keeps.
 """
 
 from __future__ import annotations
@@ -69,6 +74,31 @@ def _bench_single(cfg, episodes, seconds, scene_lookup, object_builder):
     return steps / elapsed, elapsed / steps, bare_total / len(poses), elapsed / bare_total, renders / steps
 
 
+def _independent_worker(cfg, episodes, seconds, scene_lookup, object_builder, barrier, results) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    barrier.wait()  # all processes step at the same time
+    results.put(_bench_single(cfg, episodes, seconds, scene_lookup, object_builder)[0])
+
+
+def _bench_independent(cfg, episodes, seconds, scene_lookup, object_builder, processes: int) -> float:
+    """Summed steps/s of `processes` independent single-env processes running at once."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    barrier, results = ctx.Barrier(processes), ctx.Queue()
+    procs = [ctx.Process(target=_independent_worker,
+                         args=(cfg, episodes, seconds, scene_lookup, object_builder, barrier, results))
+             for _ in range(processes)]
+    for p in procs:
+        p.start()
+    rates = [results.get(timeout=120 + 4 * seconds) for _ in procs]
+    for p in procs:
+        p.join()
+    return float(sum(rates))
+
+
 def _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_workers, num_envs):
     from recoverfly.sim.vector import VectorEnv
 
@@ -101,6 +131,7 @@ def bench_env(
         scene_lookup, object_builder = fixture_scene, fixture_object
     sps, step_s, bare_s, ratio, renders_per_step = _bench_single(cfg, episodes, seconds, scene_lookup, object_builder)
     vec_sps = _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_workers, 2 * num_workers)
+    ceiling = _bench_independent(cfg, episodes, seconds, scene_lookup, object_builder, num_workers)
     return {
         "image_size": cfg.sim.image_size,
         "single_steps_per_s": sps,
@@ -111,6 +142,9 @@ def bench_env(
         "workers": num_workers,
         "vector_steps_per_s": vec_sps,
         "vector_over_single": vec_sps / sps,
+        "independent_steps_per_s": ceiling,
+        "ceiling_over_single": ceiling / sps,
+        "vector_over_ceiling": vec_sps / ceiling,
     }
 
 
@@ -124,6 +158,8 @@ def format_bench(r: dict[str, float]) -> str:
         f"step / bare render    {r['step_over_render']:.2f}x (target <= {STEP_TARGET}x)",
         f"{r['workers']} workers             {r['vector_steps_per_s']:.0f} steps/s "
         f"= {r['vector_over_single']:.2f}x one env (target >= {SCALING_TARGET}x)",
+        f"machine ceiling       {r['workers']} independent processes, no IPC: {r['independent_steps_per_s']:.0f} steps/s "
+        f"= {r['ceiling_over_single']:.2f}x one env; the workers reach {100 * r['vector_over_ceiling']:.0f}% of it",
     ])
 
 

@@ -4,7 +4,8 @@ A city is a grid of blocks separated by streets on a square of `data_cfg.city_si
 centred on the origin. Blocks hold axis-aligned box buildings (a mix of low ones that can be
 flown over and tall ones above the default 60 m ceiling) or parks with trees; streets carry
 poles and trees as thin obstacles. Styles differ in block size, street width, height mix,
-palette and the amount of greenery. Everything follows from (style, seed, city size), so the
+palette and the amount of greenery. The unseen-map scenes use styles of their own (harbour,
+campus) that no training scene has, as TravelUAV's unseen maps are new environments. Everything follows from (style, seed, city size), so the
 same config gives the same scene in every process.
 """
 
@@ -54,8 +55,16 @@ STYLES: dict[str, Style] = {
     "parkland": Style((55, 75), (16, 22), (0.45, 0.25, 0.30), 0.35, 0.5, 0.8,
                       ((0.7, 0.75, 0.8, 1), (0.6, 0.65, 0.6, 1), (0.8, 0.8, 0.85, 1), (0.5, 0.55, 0.6, 1)),
                       (0.3, 0.5, 0.28, 1)),
+    # Styles only the unseen-map scenes use: other palettes, ground, block and height mixes.
+    "harbour": Style((60, 80), (20, 28), (0.55, 0.30, 0.15), 0.04, 1.0, 0.2,
+                     ((0.85, 0.86, 0.9, 1), (0.3, 0.45, 0.62, 1), (0.62, 0.32, 0.26, 1), (0.72, 0.68, 0.35, 1)),
+                     (0.36, 0.4, 0.46, 1)),
+    "campus": Style((42, 58), (14, 20), (0.60, 0.30, 0.10), 0.28, 0.9, 1.2,
+                    ((0.62, 0.3, 0.25, 1), (0.9, 0.86, 0.72, 1), (0.5, 0.7, 0.76, 1), (0.55, 0.55, 0.56, 1)),
+                    (0.42, 0.46, 0.34, 1)),
 }
 STYLE_ORDER: tuple[str, ...] = ("downtown", "suburb", "industrial", "oldtown", "parkland")
+UNSEEN_STYLE_ORDER: tuple[str, ...] = ("harbour", "campus")
 _HEIGHTS = ((6.0, 30.0), (30.0, 50.0), (70.0, 140.0))  # low, mid, tall ranges (m)
 _TRUNK: RGBA = (0.4, 0.28, 0.15, 1.0)
 _CROWN: RGBA = (0.15, 0.45, 0.15, 1.0)
@@ -79,7 +88,7 @@ def scene_catalogue(data_cfg: DataConfig) -> list[SceneInfo]:
     for i in range(n_train):
         out.append(SceneInfo(f"city-{i:02d}", STYLE_ORDER[i % len(STYLE_ORDER)], _seed(data_cfg.seed, 0, i), "train"))
     for j in range(data_cfg.unseen_map_scenes):
-        style = STYLE_ORDER[(j + 2) % len(STYLE_ORDER)]
+        style = UNSEEN_STYLE_ORDER[j % len(UNSEEN_STYLE_ORDER)]
         out.append(SceneInfo(f"unseen-{j:02d}", style, _seed(data_cfg.seed, 1, j), "unseen-map"))
     return out
 

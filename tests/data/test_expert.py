@@ -185,8 +185,8 @@ def test_distractors_make_the_description_matter(sampled):
         assert all((d.category, d.colour) != (t.category, t.colour) for d in rec.distractors)
         assert any(d.category == t.category for d in rec.distractors)
         assert any(d.colour == t.colour for d in rec.distractors)
-        for d in rec.distractors:
-            assert 5.0 < math.dist(d.position[:2], t.position[:2]) < 26.0
+        for d in rec.distractors:  # outside the success radius: landing by a distractor fails
+            assert 26.0 <= math.dist(d.position[:2], t.position[:2]) <= 45.0
         assert t.category in rec.instruction and t.colour in rec.instruction and t.size in rec.instruction
 
 

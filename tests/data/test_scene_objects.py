@@ -23,7 +23,9 @@ def test_catalogue_roles_and_order():
     assert cat[:19] == train and cat[19:] == unseen  # train first, in long-tail order
     assert len({s.scene_id for s in cat}) == len(cat)
     assert len({s.seed for s in cat}) == len(cat)
-    assert len({s.style for s in cat}) >= 4
+    assert len({s.style for s in train}) >= 4
+    # Unseen maps are new environments: no training scene shares their style.
+    assert not {s.style for s in unseen} & {s.style for s in train}
     # A different dataset seed gives different scenes.
     assert [s.seed for s in scene_catalogue(DataConfig(seed=1))] != [s.seed for s in cat]
 

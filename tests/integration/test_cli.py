@@ -89,3 +89,18 @@ def test_corrupt_checkpoint_is_refused(tiny_run, tmp_path):
     (bad / "grammar.json").write_text(json.dumps({"n_bins": 7}))
     res = run("evaluate", "-c", "tiny", *sets(overrides), "--policy", str(bad), "--split", "seen")
     assert res.exit_code == 2 and str(bad) in res.stderr
+
+
+def test_sampled_evaluation_does_not_depend_on_batching(tiny_run, tmp_path):
+    """Temperature sampling draws per (episode, seed): the batch size leaves results unchanged."""
+    overrides, cfg = tiny_run
+    sampled = [*overrides, "eval.greedy=false", "eval.temperature=1.0", "eval.max_episodes=3"]
+    lines = {}
+    for num_envs in (1, 3):
+        out = tmp_path / f"envs{num_envs}"
+        res = run("evaluate", "-c", "tiny", *sets([*sampled, f"eval.num_envs={num_envs}"]), "--policy",
+                  str(cfg.run_dir / "init"), "--split", "seen", "--out", str(out), "--json")
+        assert res.exit_code == 0, res.output
+        rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+        lines[num_envs] = sorted((r["episode_id"], r["seed"], r["steps"], r["path_length"]) for r in rows)
+    assert lines[1] == lines[3] and len(lines[1]) == 3

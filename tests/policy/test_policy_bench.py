@@ -9,6 +9,7 @@ def test_bench_reports_both_decoders_and_agreement():
     assert set(result["batches"]) == {"1", "3"}
     for row in result["batches"].values():
         assert row["ours_ms"] > 0 and row["generate_ms"] > 0 and row["greedy_identical"] is True
+        assert 0 < row["prefill_ms"] and row["speedup_bound"] == round(row["generate_ms"] / row["prefill_ms"], 2)
     assert set(result["targets"]) == {"no_slower_at_batch_1"}
     text = format_bench(result)
-    assert "generate ms" in text and len(text.splitlines()) == 5
+    assert "generate ms" in text and "bound" in text and len(text.splitlines()) == 6

@@ -13,5 +13,8 @@ def test_bench_env_reports_all_figures():
     assert r["step_over_render"] == pytest.approx(r["step_ms"] / (r["bare_render_ms"] * r["renders_per_step"]))
     assert r["vector_over_single"] == r["vector_steps_per_s"] / r["single_steps_per_s"]
     assert 1.0 <= r["renders_per_step"] <= 2.0
+    assert r["independent_steps_per_s"] > 0
+    assert r["ceiling_over_single"] == r["independent_steps_per_s"] / r["single_steps_per_s"]
+    assert r["vector_over_ceiling"] == r["vector_steps_per_s"] / r["independent_steps_per_s"]
     text = format_bench(r)
-    assert "target <= 1.25x" in text and "target >= 1.7x" in text
+    assert "target <= 1.25x" in text and "target >= 1.7x" in text and "machine ceiling" in text
