@@ -78,7 +78,9 @@ def run_study(cfg: RecoverflyConfig, study: str) -> Path:
     init = pretrain(cfg, resume=True, restart_stale=True)
     study_dir = cfg.run_dir / "studies" / study
     study_dir.mkdir(parents=True, exist_ok=True)
-    evaluate_fresh(cfg, str(init), study_dir / "init" / "eval" / "init")
+    init_eval = study_dir / "init" / "eval" / "init"
+    _start_from(cfg.run_dir / "eval" / "init", init_eval)
+    evaluate_fresh(cfg, str(init), init_eval)
     for variant in spec["variants"]:
         vdir = study_dir / variant["name"]
         vcfg = cfg.with_overrides({**variant["set"], "run.dir": str(vdir), "data.dir": str(cfg.data_dir)})
@@ -88,6 +90,13 @@ def run_study(cfg: RecoverflyConfig, study: str) -> Path:
         {k: v[k] for k in ("name", "label", "components")} for v in spec["variants"]]})
     build_report(cfg, study, [study_dir], study_dir / "report")
     return study_dir
+
+
+def _start_from(done: Path, out: Path) -> None:
+    """Seed `out` with an evaluation already done (the pipeline's, of the same initial policy):
+    `evaluate` then plays only what is missing, or starts over if its protocol differs."""
+    if not out.exists() and (done / "eval_meta.json").is_file():
+        shutil.copytree(done, out)
 
 
 def build_report(cfg: RecoverflyConfig, kind: str, run_dirs: list[Path], out: Path | None,

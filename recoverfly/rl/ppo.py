@@ -20,6 +20,17 @@ def stack_field(transitions, name: str) -> torch.Tensor:
     return torch.stack([getattr(t, name) for t in transitions])
 
 
+def update_passes(update_epochs: int, transitions: int, global_batch: int) -> int:
+    """Passes over a rollout: `update_epochs` for a full epoch, proportionally fewer (at least
+    one) for a short one, e.g. the last epoch of a stage that the fresh-task budget cut off.
+
+    Without this, a handful of transitions gets as many passes as a full batch, so the same few
+    samples take many steps: the ratios run away (measured: KL to the reference 0.1 -> 0.9 in
+    one such update)."""
+    share = min(1.0, transitions / max(1, global_batch))
+    return max(1, round(update_epochs * share))
+
+
 def ppo_update(
     policy,
     rollout: Rollout,
@@ -27,11 +38,13 @@ def ppo_update(
     optimizer_step: Callable[[torch.Tensor], float],
     generator: torch.Generator,
     reference: Callable | None = None,
+    global_batch: int | None = None,
 ) -> dict[str, float]:
-    """Run `cfg.ppo.update_epochs` passes of minibatch updates; returns averaged health metrics.
+    """Run `update_passes(...)` passes of minibatch updates; returns averaged health metrics.
 
     `optimizer_step(loss) -> grad_norm` does backward, all-reduce, clipping and the step.
     `reference(inputs, tokens, mask) -> log_dists` gives the frozen reference's distributions.
+    `global_batch` is this rank's full epoch size (default `cfg.ppo.global_batch`).
     """
     from recoverfly.policy.decode import evaluate_actions
     from recoverfly.policy.inputs import build_inputs
@@ -51,7 +64,8 @@ def ppo_update(
     sums: dict[str, float] = defaultdict(float)
     count = 0
     policy.eval()  # gradients still flow; dropout stays off so the ratio starts at exactly 1
-    for _ in range(p.update_epochs):
+    passes = update_passes(p.update_epochs, n, global_batch if global_batch is not None else p.global_batch)
+    for _ in range(passes):
         order = torch.randperm(n, generator=generator).to(dev)
         for start in range(0, n, p.minibatch):
             idx = order[start:start + p.minibatch]
@@ -84,6 +98,7 @@ def ppo_update(
     metrics["adv_mean"] = float(rollout.advantages.mean())
     metrics["adv_std"] = float(rollout.advantages.std()) if n > 1 else 0.0
     metrics["minibatches"] = count
+    metrics["passes"] = passes
     metrics["transitions"] = n
     return metrics
 

@@ -227,17 +227,17 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     elif stage == 1 and cfg.replay.enabled and cfg.replay.seed_episodes > 0:
         _seed_pool(cfg, collector, source, pool, dist)
 
+    rank_batch = max(1, cfg.ppo.global_batch // dist.world_size)
     with Bars(progress and dist.is_main) as bars:
         bar = bars.add(f"stage {stage}", cfg.ppo.rollout_epochs, start_epoch)
         for epoch in range(start_epoch, cfg.ppo.rollout_epochs):
             t0 = time.perf_counter()
-            rollout = collector.collect(source, max(1, cfg.ppo.global_batch // dist.world_size),
-                                        cfg.ppo.gamma, cfg.ppo.lam)
+            rollout = collector.collect(source, rank_batch, cfg.ppo.gamma, cfg.ppo.lam)
             t_roll = time.perf_counter() - t0
             outcomes = [o for part in dist.gather(rollout.outcomes) for o in part]
             update_pool(pool, outcomes)
             _even_out(rollout, dist)
-            metrics = ppo_update(policy, rollout, cfg, loop.step, torch_gen, reference)
+            metrics = ppo_update(policy, rollout, cfg, loop.step, torch_gen, reference, global_batch=rank_batch)
             lrs = loop.lrs()
             loop.schedule_step()
             record = {

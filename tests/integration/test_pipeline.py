@@ -48,3 +48,18 @@ def test_pipeline_runs_skips_and_reruns_only_dependents(tmp_path):
         assert again[kept] == before[kept]
     for redone in ("stage1/log.jsonl", "stage2/log.jsonl", "eval/final/episodes.jsonl"):
         assert again[redone] != before[redone]
+
+    # A study reuses the run's dataset, initial policy and the pipeline's evaluation of it.
+    args = ["study", "--study", "ppo", "-c", "tiny", "--set", f"run.dir={run_dir}", "--seeds", "1"]
+    for o in [*TINY_RUN, "ppo.rollout_epochs=1"]:
+        args += ["--set", o]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    study = run_dir / "studies" / "ppo"
+    assert (study / "init/eval/init/episodes.jsonl").read_text() == (run_dir / "eval/init/episodes.jsonl").read_text()
+    for variant in ("sequence", "token"):
+        assert json.loads((study / variant / "eval/final/metrics.json").read_text()).keys() == {
+            "seen", "unseen-map", "unseen-object"}
+    assert (study / "report" / "report.md").is_file()
+    final = mtimes(run_dir)
+    assert all(final[k] == again[k] for k in ("data/train.jsonl", "init/log.jsonl", "eval/init/episodes.jsonl"))

@@ -38,6 +38,7 @@ def test_lr_zero_keeps_ratio_one_and_kl_zero_every_epoch(tiny_run, tmp_path):
         assert abs(rec["approx_kl"]) < 1e-7
         assert abs(rec["kl_ref"]) < 1e-7  # zero-init LoRA: adapter-disabled == initial policy
         assert rec["env_steps"] >= cfg.ppo.global_batch
+        assert rec["passes"] == cfg.ppo.update_epochs  # full epochs: no budget cap in this run
     assert (out / "policy").is_dir() and (out / "replay_pool.json").is_file()
 
 
@@ -105,12 +106,17 @@ def test_torchrun_two_processes(tiny_run, tmp_path):
 
 
 def test_fresh_task_budget_ends_the_stage_early(tiny_run, tmp_path):
-    cfg = cfg_with(tiny_run, "ppo.fresh_fraction=0.05", "ppo.rollout_epochs=5", "replay.enabled=false")
+    cfg = cfg_with(tiny_run, "ppo.fresh_fraction=0.05", "ppo.rollout_epochs=5", "replay.enabled=false", "ppo.update_epochs=4")
     out = train_stage(cfg, 1, out=tmp_path / "s1", progress=False)
     lines = log_lines(out)
     n_train = sum(1 for _ in (cfg.data_dir / "train.jsonl").open())
     cap = max(1, round(n_train * 0.05) // 2)
     assert lines[-1]["fresh_tasks"] == cap and len(lines) < 5
+    from recoverfly.rl.ppo import update_passes
+
+    assert lines[-1]["transitions"] < cfg.ppo.global_batch  # the cap cut the last epoch short
+    for rec in lines:  # ... and that epoch takes proportionally fewer passes
+        assert rec["passes"] == update_passes(cfg.ppo.update_epochs, rec["transitions"], cfg.ppo.global_batch)
     assert (out / "policy").is_dir()
 
 
