@@ -78,14 +78,15 @@ def run_study(cfg: RecoverflyConfig, study: str) -> Path:
     init = pretrain(cfg, resume=True, restart_stale=True)
     study_dir = cfg.run_dir / "studies" / study
     study_dir.mkdir(parents=True, exist_ok=True)
-    init_eval = study_dir / "init" / "eval" / "init"
-    _start_from(cfg.run_dir / "eval" / "init", init_eval)
-    evaluate_fresh(cfg, str(init), init_eval)
     for variant in spec["variants"]:
         vdir = study_dir / variant["name"]
         vcfg = cfg.with_overrides({**variant["set"], "run.dir": str(vdir), "data.dir": str(cfg.data_dir)})
         final = train_stages(vcfg, vdir, init)
         evaluate_fresh(vcfg, str(final), vdir / "eval" / "final")
+    # Last, so that a pipeline running alongside has usually evaluated the same policy by then.
+    init_eval = study_dir / "init" / "eval" / "init"
+    _start_from(cfg.run_dir / "eval" / "init", init_eval)
+    evaluate_fresh(cfg, str(init), init_eval)
     write_json(study_dir / "study.json", {"study": study, "variants": [
         {k: v[k] for k in ("name", "label", "components")} for v in spec["variants"]]})
     build_report(cfg, study, [study_dir], study_dir / "report")

@@ -24,9 +24,9 @@ def update_passes(update_epochs: int, transitions: int, global_batch: int) -> in
     """Passes over a rollout: `update_epochs` for a full epoch, proportionally fewer (at least
     one) for a short one, e.g. the last epoch of a stage that the fresh-task budget cut off.
 
-    Without this, a handful of transitions gets as many passes as a full batch, so the same few
-    samples take many steps: the ratios run away (measured: KL to the reference 0.1 -> 0.9 in
-    one such update)."""
+    Without this, the few episodes of such an epoch get as many passes as a full batch: every
+    step pushes the same two or three trajectories and the ratios run away (measured on
+    `default` with 8 passes: KL to the reference 0.10 -> 0.89 in one such update)."""
     share = min(1.0, transitions / max(1, global_batch))
     return max(1, round(update_epochs * share))
 
