@@ -60,6 +60,6 @@ def test_pipeline_runs_skips_and_reruns_only_dependents(tmp_path):
     for variant in ("sequence", "token"):
         assert json.loads((study / variant / "eval/final/metrics.json").read_text()).keys() == {
             "seen", "unseen-map", "unseen-object"}
-    assert (study / "report" / "report.md").is_file()
+    assert (study / "report" / "ppo.md").is_file()
     final = mtimes(run_dir)
     assert all(final[k] == again[k] for k in ("data/train.jsonl", "init/log.jsonl", "eval/init/episodes.jsonl"))
