@@ -159,7 +159,7 @@ def ablations_section(study_dir: Path, seeds: Seeds = None) -> Section:
 
 def sampling_section(study_dir: Path, seeds: Seeds = None) -> Section:
     study = load_study(study_dir)
-    table = sampling_table(variant_entries(study_dir, study), seeds)
+    table = sampling_table(variant_entries(study_dir, study), seeds, init=init_entry(study_dir, study))
     return Section(f"Scene sampling ({study_dir})", [_named(table, study)])
 
 

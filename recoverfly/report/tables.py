@@ -237,14 +237,24 @@ def ablation_table(init: Entry, variants: Sequence[Entry], components: Sequence[
     return rank_columns(table)
 
 
-def sampling_table(entries: Sequence[Entry], seeds: Sequence[str] | None = None) -> Table:
-    """Paper Table 5: scene-sampling strategies, full-split SR per split and Avg."""
+def sampling_table(entries: Sequence[Entry], seeds: Sequence[str] | None = None,
+                   init: Entry | None = None) -> Table:
+    """Paper Table 5: scene-sampling strategies, full-split SR per split and Avg.
+
+    With `init`, the initial policy heads the table (unranked) and every strategy shows its
+    change against it, as in the ablation table."""
     table = Table("sampling", "Scene-sampling strategies (full-split SR, %)",
                   [Column("strategy", "Sampling Strategy", align="left")] + _sr_columns())
-    seeds = _seeds_by_split(entries, seeds)
-    for e in entries:
-        _, cells, note = _sr_row(e, seeds, None)
-        table.rows.append(Row([Cell(e.label)] + cells, note=note))
+    seeds = _seeds_by_split([*([init] if init else []), *entries], seeds)
+    base = None
+    if init is not None:
+        base, cells, note = _sr_row(init, seeds, None)
+        table.rows.append(Row([Cell(init.label)] + cells, ranked=False, note=note))
+    for i, e in enumerate(entries):
+        _, cells, note = _sr_row(e, seeds, base)
+        table.rows.append(Row([Cell(e.label)] + cells, rule_before=init is not None and i == 0, note=note))
+    if init is not None:
+        table.notes.append(f"Parenthesised values: change vs {init.label}; Avg. is the unweighted mean of the splits.")
     return rank_columns(table)
 
 

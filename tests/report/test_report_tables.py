@@ -129,6 +129,13 @@ def test_sampling_table_paper_table5(helpers):
     assert marks(t, "seen") == ["", "U", "B"]
     assert marks(t, "unseen-map") == ["U", "", "B"]
     assert marks(t, "avg") == ["", "U", "B"]
+    # With the initial policy: an unranked first row, and every strategy's change against it.
+    t = sampling_table([Entry(k, _sr(helpers, v)) for k, v in rows.items()],
+                       init=Entry("BC init", _sr(helpers, (50.0, 40.0, 60.0))))
+    assert [r.cells[0].value for r in t.rows][0] == "BC init" and not t.rows[0].ranked
+    assert [r.cells[col(t, "seen")].delta for r in t.rows] == [None, pytest.approx(0.71), pytest.approx(6.13),
+                                                               pytest.approx(6.28)]
+    assert marks(t, "seen") == ["", "", "U", "B"] and "change vs BC init" in t.notes[0]
 
 
 def test_ppo_table_bolds_higher_per_row(helpers):
