@@ -8,6 +8,8 @@ The machine's own ceiling is measured in the same run: as many independent proce
 workers, each stepping its own env with no IPC at all, started together. Their summed rate over
 one env's rate is what the cores give (shared caches, memory bandwidth, SMT siblings); the
 VectorEnv cannot beat it, and `vector / ceiling` is the share of it that the IPC keeps.
+The lockstep ceiling replays the VectorEnv's round trips with a fixed busy-wait of one env
+step in place of the env: what the protocol alone allows, without the envs' varying costs.
 """
 
 from __future__ import annotations
@@ -115,6 +117,20 @@ def _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_work
         return steps / (time.perf_counter() - t0)
 
 
+def _bench_lockstep(cfg, num_workers: int, num_envs: int, step_s: float, seconds: float) -> float:
+    """Steps/s of the lockstep VectorEnv when every env step costs exactly `step_s` (no env)."""
+    from recoverfly.sim.vector import VectorEnv
+
+    with VectorEnv(cfg, num_envs, num_workers, lambda _slot: None) as vec:
+        vec.spin(0.0)
+        rounds = 0
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            vec.spin(step_s)
+            rounds += 1
+        return rounds * num_envs / (time.perf_counter() - t0)
+
+
 def bench_env(
     cfg: RecoverflyConfig,
     episodes: Sequence[EpisodeRecord] | None = None,
@@ -132,6 +148,7 @@ def bench_env(
     sps, step_s, bare_s, ratio, renders_per_step = _bench_single(cfg, episodes, seconds, scene_lookup, object_builder)
     vec_sps = _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_workers, 2 * num_workers)
     ceiling = _bench_independent(cfg, episodes, seconds, scene_lookup, object_builder, num_workers)
+    lockstep = _bench_lockstep(cfg, num_workers, 2 * num_workers, step_s, seconds)
     return {
         "image_size": cfg.sim.image_size,
         "single_steps_per_s": sps,
@@ -145,6 +162,8 @@ def bench_env(
         "independent_steps_per_s": ceiling,
         "ceiling_over_single": ceiling / sps,
         "vector_over_ceiling": vec_sps / ceiling,
+        "lockstep_steps_per_s": lockstep,
+        "lockstep_over_single": lockstep / sps,
     }
 
 
@@ -160,6 +179,8 @@ def format_bench(r: dict[str, float]) -> str:
         f"= {r['vector_over_single']:.2f}x one env (target >= {SCALING_TARGET}x)",
         f"machine ceiling       {r['workers']} independent processes, no IPC: {r['independent_steps_per_s']:.0f} steps/s "
         f"= {r['ceiling_over_single']:.2f}x one env; the workers reach {100 * r['vector_over_ceiling']:.0f}% of it",
+        f"lockstep ceiling      the same workers when every env step costs exactly one env's step time "
+        f"(no env): {r['lockstep_over_single']:.2f}x one env (pipe round trips and scheduling)",
     ])
 
 

@@ -38,6 +38,14 @@ def _serve(envs: dict, cmd: str, payload: dict) -> dict:
         return {s: envs[s].reset(options={"episode": ep}) for s, ep in payload.items()}
     if cmd == "step":
         return {s: envs[s].step(a) for s, a in payload.items()}
+    if cmd == "spin":  # busy-wait, no env: the benchmark's lockstep round trip at a fixed cost
+        import time
+
+        for s, seconds in payload.items():
+            end = time.perf_counter() + seconds
+            while time.perf_counter() < end:
+                pass
+        return {s: None for s in payload}
     raise ValueError(f"unknown worker command {cmd!r}")
 
 
@@ -225,6 +233,12 @@ class VectorEnv:
         raise WorkerCrashed(f"env worker for slots {be.slots} died {self.max_restarts} times in a row")
 
     # -- API -------------------------------------------------------------------------------
+    def spin(self, seconds_per_slot: float) -> None:
+        """One lockstep round trip in which every slot costs exactly `seconds_per_slot` of
+        worker CPU: separates the IPC and scheduling cost from the envs' own cost."""
+        self._run("spin", {i: seconds_per_slot for i in range(self.num_envs)})
+
+
     def reset(self) -> list[dict | None]:
         """Ask `episode_source` for every slot and reset; None for an idle slot."""
         self.episodes = [self.episode_source(i) for i in range(self.num_envs)]

@@ -16,5 +16,7 @@ def test_bench_env_reports_all_figures():
     assert r["independent_steps_per_s"] > 0
     assert r["ceiling_over_single"] == r["independent_steps_per_s"] / r["single_steps_per_s"]
     assert r["vector_over_ceiling"] == r["vector_steps_per_s"] / r["independent_steps_per_s"]
+    # busy-waiting one env step per slot cannot beat 2 workers' worth of CPU
+    assert 0 < r["lockstep_over_single"] <= 2.2
     text = format_bench(r)
-    assert "target <= 1.25x" in text and "target >= 1.7x" in text and "machine ceiling" in text
+    assert "target <= 1.25x" in text and "target >= 1.7x" in text and "machine ceiling" in text and "lockstep ceiling" in text

@@ -115,3 +115,15 @@ def test_an_episode_that_always_kills_its_worker_raises_after_the_restart_limit(
         with pytest.raises(WorkerCrashed, match="2 times"):
             vec.step([act(land=1)])  # A ends, the reset into `bad` kills the worker every time
         assert vec.restarts == 2
+
+
+def test_spin_is_one_lockstep_round_trip_of_fixed_cost():
+    import time
+
+    cfg = RecoverflyConfig().with_overrides({"sim.image_size": 32})
+    with VectorEnv(cfg, num_envs=4, num_workers=2, episode_source=lambda _slot: None) as vec:
+        vec.spin(0.0)
+        t0 = time.perf_counter()
+        vec.spin(0.02)  # two slots per worker, in parallel across the workers
+        elapsed = time.perf_counter() - t0
+    assert 0.04 <= elapsed < 0.5
