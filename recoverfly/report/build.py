@@ -188,8 +188,9 @@ def _episodes_or_note(path: Path, notes: list[str]) -> list[dict] | None:
     return None
 
 
-def replay_section(run_dirs: Sequence[Path]) -> Section:
-    """Table 6 from a study dir (its `replay_pair`, else its first two variants) or two run dirs."""
+def replay_section(run_dirs: Sequence[Path], fig_dir: Path | None = None) -> Section:
+    """Table 6 from a study dir (its `replay_pair`, else its first two variants) or two run dirs;
+    with `fig_dir`, also Figures 6 and 7 of the second (replay-enabled) run's training."""
     run_dirs = [Path(p) for p in run_dirs]
     if len(run_dirs) == 1 and (run_dirs[0] / "study.json").is_file():
         study = load_study(run_dirs[0])
@@ -214,13 +215,14 @@ def replay_section(run_dirs: Sequence[Path]) -> Section:
         by_split = {s: None for s in (*EVAL_SPLIT_NAMES, "all")}
     title = f"Paired outcome transitions: {base_label} → {new_label}"
     table = _named(replay_table(by_split, title, notes), {"study": study_name})
-    return Section(f"Failure replay ({base_dir} → {new_dir})", [table])
+    section = Section(f"Failure replay ({base_dir} → {new_dir})", [table])
+    if fig_dir is not None:
+        _replay_figures(new_dir, Path(fig_dir), section)
+    return section
 
 
-def training_figures(run_dir: Path, fig_dir: Path) -> Section:
-    """Figures 6, 7 and 9 from a run dir's stage logs, replay pool and dataset manifest."""
-    run_dir, fig_dir = Path(run_dir), Path(fig_dir)
-    section = Section(f"Training ({run_dir})")
+def _replay_figures(run_dir: Path, fig_dir: Path, section: Section) -> None:
+    """Figure 6 (failure events during training) and Figure 7 (final pool states) of one run."""
     logs, missing = stage_logs(run_dir)
     if not logs:
         section.notes += [f"missing: {p}" for p in missing]
@@ -232,6 +234,13 @@ def training_figures(run_dir: Path, fig_dir: Path) -> Section:
         section.figures.append(figures.replay_states_figure(_read_json(pools[0]), fig_dir / "replay_pool.png"))
     else:
         section.notes.append(f"missing: {run_dir}/stage*/replay_pool.json")
+
+
+def training_figures(run_dir: Path, fig_dir: Path) -> Section:
+    """Figures 6, 7 and 9 from a run dir's stage logs, replay pool and dataset manifest."""
+    run_dir, fig_dir = Path(run_dir), Path(fig_dir)
+    section = Section(f"Training ({run_dir})")
+    _replay_figures(run_dir, fig_dir, section)
     manifest = run_dir / "data" / "manifest.json"
     if manifest.is_file():
         try:
@@ -253,7 +262,7 @@ def _read_json(path: Path) -> Any:
 def study_sections(study_dir: Path, fig_dir: Path, seeds: Seeds = None) -> list[Section]:
     kind = study_kind(load_study(study_dir), study_dir)
     if kind == "ablations":
-        return [ablations_section(study_dir, seeds), replay_section([study_dir])]
+        return [ablations_section(study_dir, seeds), replay_section([study_dir], fig_dir / "replay")]
     if kind == "sampling":
         return [sampling_section(study_dir, seeds)]
     return [ppo_section(study_dir, fig_dir, seeds)]
@@ -312,7 +321,7 @@ def build_sections(kind: str, run_dirs: Sequence[Path], out_dir: Path, seeds: Se
     if kind == "ppo":
         return [ppo_section(d, fig_dir, seeds) for d in run_dirs]
     if kind == "replay":
-        return [replay_section(run_dirs)]
+        return [replay_section(run_dirs, fig_dir)]
     return all_sections(run_dirs, fig_dir, seeds)
 
 

@@ -99,6 +99,8 @@ def make_ablation_study(root):
     write_eval(study / "id2", "final", episodes(lambda s, i, seed: i in (0, 2)))
     write_eval(study / "id3", "final", episodes(lambda s, i, seed: True), with_metrics=False)
     write_stage(study / "id1", "stage1", [0.0, 1.0], {"collision": 1})
+    write_stage(study / "id2", "stage1", [0.5], {"collision": 2, "stuck": 1}, pool=[
+        {"task_id": "t", "scene": "s0", "failure": "collision", "state": "active", "attempts": 0}])
     return study
 
 
@@ -121,6 +123,9 @@ def test_replay_report_from_study(tmp_path):
     assert "ID 1 → ID 2" in md
     assert "| Seen | 3 | 3 | 3 | 3 | +0 | 50.00 | 50.00 | +0.00 |" in md
     assert "| All Splits | 9 | 9 | 9 | 9 | +0 | 50.00 | 50.00 | +0.00 |" in md
+    # Figures 6 and 7 of the replay-enabled variant's training
+    assert (tmp_path / "out" / "figures" / "failure_events.png").stat().st_size > 0
+    assert (tmp_path / "out" / "figures" / "replay_pool.png").stat().st_size > 0
 
 
 def test_replay_report_missing_episodes_named(tmp_path, run_dir):
