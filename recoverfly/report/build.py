@@ -65,10 +65,7 @@ def load_study(study_dir: Path) -> dict[str, Any]:
     path = Path(study_dir) / "study.json"
     if not path.is_file():
         raise MissingPrerequisite(f"{path}: no study.json — is {study_dir} a study directory?")
-    try:
-        study = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise DataError(f"{path}: not valid JSON ({exc.msg})") from None
+    study = _read_json(path)
     if not isinstance(study, dict) or not isinstance(study.get("variants"), list) or "study" not in study:
         raise DataError(f'{path}: expected {{"study": name, "variants": [...]}}')
     for i, v in enumerate(study["variants"]):

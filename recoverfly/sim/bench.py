@@ -77,9 +77,6 @@ def _bench_single(cfg, episodes, seconds, scene_lookup, object_builder):
 
 
 def _independent_worker(cfg, episodes, seconds, scene_lookup, object_builder, barrier, results) -> None:
-    import torch
-
-    torch.set_num_threads(1)
     barrier.wait()  # all processes step at the same time
     results.put(_bench_single(cfg, episodes, seconds, scene_lookup, object_builder)[0])
 
