@@ -1,3 +1,4 @@
+import pytest
 from policy_fixtures import TINY
 
 from recoverfly.config import load_config
@@ -9,7 +10,10 @@ def test_bench_reports_both_decoders_and_agreement():
     assert set(result["batches"]) == {"1", "3"}
     for row in result["batches"].values():
         assert row["ours_ms"] > 0 and row["generate_ms"] > 0 and row["greedy_identical"] is True
-        assert 0 < row["prefill_ms"] and row["speedup_bound"] == round(row["generate_ms"] / row["prefill_ms"], 2)
+        # the bound is computed before rounding the times it is made of: agree to the last digit
+        assert 0 < row["prefill_ms"]
+        assert row["speedup_bound"] == pytest.approx(row["generate_ms"] / row["prefill_ms"], rel=0.01, abs=0.011)
+        assert row["speedup"] == pytest.approx(row["generate_ms"] / row["ours_ms"], rel=0.01, abs=0.011)
     assert set(result["targets"]) == {"no_slower_at_batch_1"}
     text = format_bench(result)
     assert "generate ms" in text and "bound" in text and len(text.splitlines()) == 6
