@@ -2,7 +2,8 @@
 
 The bare render is the two getCameraImage calls alone, replayed at every pose the env rendered
 (steps and resets) in the last episode's world, so step/bare = env time / bare render time. Targets (printed,
-not asserted): step <= 1.25 x bare render, 2 workers >= 1.7 x one env.
+not asserted): step <= 1.25 x bare render, 2 workers >= 1.7 x one env. The VectorEnv runs as many
+slots as evaluation steps together (`eval.num_envs`), split over the workers.
 
 The machine's own ceiling is measured in the same run: as many independent processes as
 workers, each stepping its own env with no IPC at all, started together. Their summed rate over
@@ -143,9 +144,10 @@ def bench_env(
         episodes = city_episodes(16)
         scene_lookup, object_builder = fixture_scene, fixture_object
     sps, step_s, bare_s, ratio, renders_per_step = _bench_single(cfg, episodes, seconds, scene_lookup, object_builder)
-    vec_sps = _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_workers, 2 * num_workers)
+    num_envs = max(num_workers, cfg.eval.num_envs)  # as many slots as evaluation steps together
+    vec_sps = _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_workers, num_envs)
     ceiling = _bench_independent(cfg, episodes, seconds, scene_lookup, object_builder, num_workers)
-    lockstep = _bench_lockstep(cfg, num_workers, 2 * num_workers, step_s, seconds)
+    lockstep = _bench_lockstep(cfg, num_workers, num_envs, step_s, seconds)
     return {
         "image_size": cfg.sim.image_size,
         "single_steps_per_s": sps,
@@ -154,6 +156,7 @@ def bench_env(
         "renders_per_step": renders_per_step,
         "step_over_render": ratio,
         "workers": num_workers,
+        "vector_envs": num_envs,
         "vector_steps_per_s": vec_sps,
         "vector_over_single": vec_sps / sps,
         "independent_steps_per_s": ceiling,
@@ -172,7 +175,7 @@ def format_bench(r: dict[str, float]) -> str:
         f"{r['renders_per_step']:.2f} renders/step incl. resets)",
         f"bare render           {r['bare_render_ms']:.2f} ms (front RGB-D + down RGB)",
         f"step / bare render    {r['step_over_render']:.2f}x (target <= {STEP_TARGET}x)",
-        f"{r['workers']} workers             {r['vector_steps_per_s']:.0f} steps/s "
+        f"{r['workers']} workers             {r['vector_envs']} envs (eval.num_envs): {r['vector_steps_per_s']:.0f} steps/s "
         f"= {r['vector_over_single']:.2f}x one env (target >= {SCALING_TARGET}x)",
         f"machine ceiling       {r['workers']} independent processes, no IPC: {r['independent_steps_per_s']:.0f} steps/s "
         f"= {r['ceiling_over_single']:.2f}x one env; the workers reach {100 * r['vector_over_ceiling']:.0f}% of it",

@@ -157,6 +157,17 @@ def episode_summary(episode: EpisodeRecord, info: dict, terminated: bool) -> dic
     }
 
 
+class _StepResult:
+    """The five per-slot outputs of `VectorEnv.step`, filled backend by backend."""
+
+    def __init__(self, n: int):
+        self.obs: list[dict | None] = [None] * n
+        self.rewards = np.zeros(n, np.float32)
+        self.term = np.zeros(n, bool)
+        self.trunc = np.zeros(n, bool)
+        self.infos: list[dict] = [{} for _ in range(n)]
+
+
 class VectorEnv:
     """N env slots with same-step auto-reset; see the module docstring."""
 
@@ -189,32 +200,43 @@ class VectorEnv:
         self._owner = {s: b for b, be in enumerate(self._backends) for s in be.slots}
 
     # -- the round trip with crash recovery -------------------------------------------------
+    def _by_backend(self, payload: dict[int, Any]) -> dict[int, dict[int, Any]]:
+        """Split a per-slot payload by owning backend, in slot order (backends own ascending
+        contiguous slot ranges, so backend order is slot order too)."""
+        parts: dict[int, dict[int, Any]] = {}
+        for s in sorted(payload):
+            parts.setdefault(self._owner[s], {})[s] = payload[s]
+        return parts
+
+    def _send(self, b: int, cmd: str, part: dict[int, Any]) -> bool:
+        try:
+            self._backends[b].submit(cmd, part)
+            return True
+        except ConnectionError:
+            return False
+
+    def _receive(self, b: int, sent: bool) -> tuple[dict[int, Any], set[int]]:
+        """Backend b's results; if it crashed, it is restarted and all its active episodes
+        re-run from their start (their results are then (obs, info) of the reset; the slots
+        come back in the set)."""
+        if sent:
+            try:
+                return self._backends[b].collect(), set()
+            except ConnectionError:
+                pass
+        out = self._recover(b)
+        return out, set(out)
+
     def _run(self, cmd: str, payload: dict[int, Any]) -> tuple[dict[int, Any], set[int]]:
-        """Send `cmd` for the given slots to their backends at once and gather the results.
-        A crashed backend is restarted and all its active episodes re-run from their start
-        (their results are then (obs, info) of the reset; the slots come back in the set)."""
-        by_backend: dict[int, dict[int, Any]] = {}
-        for s, v in payload.items():
-            by_backend.setdefault(self._owner[s], {})[s] = v
-        crashed: list[int] = []
-        for b, part in by_backend.items():
-            try:
-                self._backends[b].submit(cmd, part)
-            except ConnectionError:
-                crashed.append(b)
+        """Send `cmd` for the given slots to their backends at once and gather the results."""
+        parts = self._by_backend(payload)
+        sent = {b: self._send(b, cmd, part) for b, part in parts.items()}
         results: dict[int, Any] = {}
-        for b in by_backend:
-            if b in crashed:
-                continue
-            try:
-                results.update(self._backends[b].collect())
-            except ConnectionError:
-                crashed.append(b)
         restarted: set[int] = set()
-        for b in crashed:
-            out = self._recover(b)
+        for b in parts:
+            out, again = self._receive(b, sent[b])
             results.update(out)
-            restarted.update(out)
+            restarted.update(again)
         return results, restarted
 
     def _recover(self, b: int) -> dict[int, Any]:
@@ -246,15 +268,15 @@ class VectorEnv:
         return [results[i][0] if i in results else None for i in range(self.num_envs)]
 
     def step(self, actions: list[Any]):
-        """Step every active slot; returns (obs, rewards, terminated, truncated, infos)."""
+        """Step every active slot; returns (obs, rewards, terminated, truncated, infos).
+
+        Backends are collected in slot order and each one's finished slots are reset as soon as
+        its own step results are in, so a worker's resets overlap the other workers' steps
+        instead of waiting for the slowest one; `episode_source` is still called in slot order."""
         if len(actions) != self.num_envs:
             raise ValueError(f"expected {self.num_envs} actions, got {len(actions)}")
         n = self.num_envs
-        obs: list[dict | None] = [None] * n
-        rewards = np.zeros(n, np.float32)
-        term = np.zeros(n, bool)
-        trunc = np.zeros(n, bool)
-        infos: list[dict] = [{} for _ in range(n)]
+        out = _StepResult(n)
         payload = {}
         for i, a in enumerate(actions):
             if self.episodes[i] is None:
@@ -262,33 +284,45 @@ class VectorEnv:
             if a is None:
                 raise ValueError(f"slot {i} runs an episode but got no action")
             payload[i] = a
-        results, restarted = self._run("step", payload)
-        finished: dict[int, EpisodeRecord | None] = {}
-        for i, res in results.items():
+        parts = self._by_backend(payload)
+        sent = {b: self._send(b, "step", part) for b, part in parts.items()}
+        resets: dict[int, tuple[dict[int, EpisodeRecord], bool]] = {}
+        for b in parts:
+            results, restarted = self._receive(b, sent[b])
+            pending = self._finish(results, restarted, out)
+            if pending:
+                resets[b] = (pending, self._send(b, "reset", pending))
+        for b, (pending, ok) in resets.items():
+            results, restarted = self._receive(b, ok)
+            for i, (o, info) in results.items():
+                out.obs[i] = o
+                if i in restarted:
+                    out.infos[i]["restarted"] = True
+                if i in pending:
+                    out.infos[i]["reset_info"] = info
+        return out.obs, out.rewards, out.term, out.trunc, out.infos
+
+    def _finish(self, results: dict[int, Any], restarted: set[int], out: "_StepResult") -> dict[int, EpisodeRecord]:
+        """Record one backend's step results; returns the next episodes of its finished slots."""
+        pending: dict[int, EpisodeRecord] = {}
+        for i in sorted(results):
+            res = results[i]
             if i in restarted:
-                obs[i], infos[i] = res[0], dict(res[1], restarted=True)
+                out.obs[i], out.infos[i] = res[0], dict(res[1], restarted=True)
                 continue
             o, r, te, tr, info = res
-            obs[i], rewards[i], term[i], trunc[i], infos[i] = o, r, te, tr, dict(info)
+            out.obs[i], out.rewards[i], out.term[i], out.trunc[i], out.infos[i] = o, r, te, tr, dict(info)
             if te or tr:
                 ep = self.episodes[i]
-                infos[i]["final_observation"] = o
-                infos[i]["final_info"] = info
-                infos[i]["episode"] = episode_summary(ep, info, bool(te))
+                out.infos[i]["final_observation"] = o
+                out.infos[i]["final_info"] = info
+                out.infos[i]["episode"] = episode_summary(ep, info, bool(te))
                 nxt = self.episode_source(i)
                 self.episodes[i] = nxt
-                finished[i] = nxt
-                obs[i] = None
-        pending = {i: ep for i, ep in finished.items() if ep is not None}
-        if pending:
-            res2, restarted2 = self._run("reset", pending)
-            for i, (o, info) in res2.items():
-                obs[i] = o
-                if i in restarted2:
-                    infos[i]["restarted"] = True
-                if i in pending:
-                    infos[i]["reset_info"] = info
-        return obs, rewards, term, trunc, infos
+                out.obs[i] = None
+                if nxt is not None:
+                    pending[i] = nxt
+        return pending
 
     def close(self) -> None:
         for be in self._backends:

@@ -10,6 +10,7 @@ def test_bench_env_reports_all_figures():
     cfg = RecoverflyConfig().with_overrides({"sim.image_size": 32})
     r = bench_env(cfg, seconds=0.3)
     assert r["single_steps_per_s"] > 0 and r["vector_steps_per_s"] > 0 and r["workers"] == 2
+    assert r["vector_envs"] == 8  # eval.num_envs of the default config
     assert r["step_over_render"] == pytest.approx(r["step_ms"] / (r["bare_render_ms"] * r["renders_per_step"]))
     assert r["vector_over_single"] == r["vector_steps_per_s"] / r["single_steps_per_s"]
     assert 1.0 <= r["renders_per_step"] <= 2.0

@@ -108,6 +108,20 @@ def _crashing_builder(rec):
     return fixture_object(rec)
 
 
+class _CrashingOnceBuilder:
+    """Like `_crashing_builder`, but only the first build of that target kills its worker (a
+    marker file tells the restarted worker that it already happened)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __call__(self, rec):
+        if rec.position[0] == 66.6 and not os.path.exists(self.marker):
+            open(self.marker, "w").close()
+            os._exit(3)
+        return fixture_object(rec)
+
+
 def test_an_episode_that_always_kills_its_worker_raises_after_the_restart_limit():
     bad = fixture_episode(target=(66.6, 0.0, 0.0), episode_id="bad")
     with VectorEnv(CFG, 1, 1, queues([[EP_A, bad]]), fixture_scene, _crashing_builder, max_restarts=2) as vec:
@@ -127,3 +141,42 @@ def test_spin_is_one_lockstep_round_trip_of_fixed_cost():
         vec.spin(0.02)  # two slots per worker, in parallel across the workers
         elapsed = time.perf_counter() - t0
     assert 0.04 <= elapsed < 0.5
+
+
+def test_auto_resets_ask_the_episode_source_in_slot_order():
+    """Backends reset their finished slots as soon as their own step is in; the source is still
+    asked in slot order, in-process and with workers alike (what makes rollouts deterministic)."""
+    for workers in (0, 2):
+        asked = []
+        serve = queues([[EP_A, EP_B]] * 4)
+
+        def source(slot, serve=serve):
+            asked.append(slot)
+            return serve(slot)
+
+        with VectorEnv(CFG, 4, workers, source, fixture_scene, fixture_object) as vec:
+            vec.reset()
+            asked.clear()
+            obs, _, te, _, infos = vec.step([act(land=1)] * 4)  # every slot's A ends at once
+            assert te.all() and asked == [0, 1, 2, 3]
+            assert [i["reset_info"]["step"] for i in infos] == [0, 0, 0, 0]
+            assert all(o["pose"].tolist() == pytest.approx([5.0, 5.0, 12.0, 1.0]) for o in obs)
+
+
+def test_a_worker_dying_in_its_auto_reset_reruns_its_episodes_and_spares_the_other(tmp_path):
+    bad = fixture_episode(target=(66.6, 0.0, 0.0), episode_id="bad")
+
+    def source(slot, q=queues([[EP_A, bad], [EP_B, EP_B], [EP_A, EP_A], [EP_B]])):
+        return q(slot)
+
+    with VectorEnv(CFG, 4, 2, source, fixture_scene, _CrashingOnceBuilder(tmp_path / "crashed")) as vec:
+        vec.reset()
+        obs, _, te, _, infos = vec.step([act(land=1), act(1.0), act(land=1), act(1.0)])
+        assert te.tolist() == [True, False, True, False]
+        # worker 0 (slots 0, 1) died resetting slot 0 into `bad` and was restarted once: slot 0
+        # starts `bad`, slot 1 re-runs B from its start; worker 1 (slots 2, 3) is untouched
+        assert vec.restarts == 1 and infos[0]["episode"]["id"] == "a"
+        assert infos[1]["restarted"] and obs[1]["pose"].tolist() == pytest.approx([5.0, 5.0, 12.0, 1.0])
+        assert obs[0]["pose"].tolist() == [0.0, 0.0, 10.0, 0.0] and infos[0]["reset_info"]["step"] == 0
+        assert "restarted" not in infos[2] and "restarted" not in infos[3]
+        assert infos[2]["reset_info"]["step"] == 0 and infos[3]["step"] == 1
