@@ -34,6 +34,8 @@ class DataConfig(Section):
     cruise_altitude_m: tuple[float, float] = Field((12.0, 50.0), description="start/cruise altitude range")
     land_altitude_m: tuple[float, float] = Field((8.0, 12.0), description="altitude of the expert's LAND")
     land_offset_m: tuple[float, float] = Field((4.0, 8.0), description="horizontal LAND offset from the target")
+    start_yaw_spread_deg: float = Field(
+        180.0, ge=0, le=180, description="start heading: the bearing to the target +- up to this (180: any heading)")
     distractors: tuple[int, int] = Field((2, 4), description="distractor count range per episode")
     distractor_radius_m: tuple[float, float] = Field(
         (26.0, 45.0), description="distractor distance from the target: beyond the success radius (events."

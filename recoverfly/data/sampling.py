@@ -15,7 +15,7 @@ import numpy as np
 from recoverfly.config.data import DataConfig
 from recoverfly.config.sim import EventsConfig, SimConfig
 from recoverfly.data.episodes import EpisodeRecord, ObjectRecord, Pose, Split
-from recoverfly.data.expert import Expert, ExpertPlan
+from recoverfly.data.expert import Expert, ExpertPlan, wrap_angle
 from recoverfly.data.occupancy import Geometry
 from recoverfly.errors import ConfigError
 from recoverfly.sim.objects import COLOURS, SIZES, build_object, world_parts
@@ -165,9 +165,17 @@ class SceneSampler:
             a = rng.uniform(-math.pi, math.pi)
             x, y = land[0] + dist * math.cos(a), land[1] + dist * math.sin(a)
             if self._inside((x, y)) and self.expert.free_at(x, y, z):
-                yaw = round(float(rng.uniform(-math.pi, math.pi)), 6)
-                return (round(x, 3), round(y, 3), z, yaw)
+                return (round(x, 3), round(y, 3), z, self._start_yaw(rng, (x, y), land))
         return None
+
+    def _start_yaw(self, rng: np.random.Generator, xy, land) -> float:
+        """Any heading at a spread of 180 deg; else the bearing to the target area +- the spread."""
+        u = float(rng.uniform(-math.pi, math.pi))
+        spread = self.data.start_yaw_spread_deg
+        if spread >= 180.0:
+            return round(u, 6)
+        bearing = math.atan2(land[1] - xy[1], land[0] - xy[0])
+        return round(wrap_angle(bearing + u * spread / 180.0), 6)
 
     def _inside(self, p) -> bool:
         xmin, ymin, xmax, ymax = self.scene.bounds
