@@ -2,10 +2,12 @@
 sim:
   image_size: 64
 data:
-  scale: 0.05
-  test_seen: 1418
-  test_unseen_map: 958
-  test_unseen_object: 629
+  # 10% of the paper's training split (791 episodes; behaviour cloning is data-bound: 5% gave
+  # 19% Seen SR, 10% gives ~40%), 5% of its test splits (71 / 48 / 32 episodes per seed)
+  scale: 0.1
+  test_seen: 709
+  test_unseen_map: 479
+  test_unseen_object: 315
 eval:
   seeds: [1, 42, 12345]
   num_envs: 16
@@ -14,7 +16,7 @@ bc:
   augment: true        # corrective states (the TravelUAV-DA analogue): +14 pp seen SR in our runs
 ppo:
   # The paper's budget: fresh tasks capped at 25% of the training set over both stages (~30%
-  # with replays); it ends each stage after about 4 epochs, before rollout_epochs.
+  # with replays); it ends each stage after about 7 epochs, before rollout_epochs.
   fresh_fraction: 0.25
   rollout_epochs: 8
   global_batch: 128    # 16 envs play >= 16 complete episodes per epoch: ~600 transitions

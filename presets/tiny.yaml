@@ -4,6 +4,9 @@ sim:
   image_size: 64
 data:
   scale: 0.01
+  test_seen: 1418          # the paper's test counts (default halves them)
+  test_unseen_map: 958
+  test_unseen_object: 629
   city_size_m: 400.0
   route_max_m: 300.0
 eval:

@@ -1,6 +1,7 @@
 """prepare-data: long-tail counts, splits, determinism, no-op re-runs and refusing bad files."""
 
 import json
+import math
 import os
 
 import pytest
@@ -37,13 +38,35 @@ def test_paper_counts_at_scale_1():
 
 @pytest.mark.parametrize("scale", [0.001, 0.005, 0.05])
 def test_small_scales_keep_every_scene_and_the_shape(scale):
-    cfg = load_config("default", {"data.scale": scale})
+    cfg = load_config("paper", {"data.scale": scale})
     train = list(split_counts(cfg.data)["train"].values())
     assert len(train) == 19 and min(train) >= 1
     assert train == sorted(train, reverse=True)
     assert train[0] == max(1, round(1545 * scale))
     for split, total in (("test-seen", 1418), ("test-unseen-map", 958), ("test-unseen-object", 629)):
         assert sum(split_counts(cfg.data)[split].values()) == max(1, round(total * scale))
+
+
+def test_default_preset_trains_on_10_percent_and_tests_on_5_percent():
+    counts = split_counts(load_config("default").data)
+    assert {split: sum(c.values()) for split, c in counts.items()} == {
+        "train": 791, "test-seen": 71, "test-unseen-map": 48, "test-unseen-object": 32}
+
+
+def test_start_heading_spread(tmp_path):
+    """180 deg: any heading; a smaller spread points the drone within it of the target area."""
+    def off_bearing(cfg):
+        out = []
+        for r in generate_split(cfg, "test-seen"):
+            gx, gy, _ = r.reference_path[-1]
+            bearing = math.atan2(gy - r.start.y, gx - r.start.x)
+            out.append(abs(math.degrees(math.remainder(r.start.yaw - bearing, 2 * math.pi))))
+        return out
+
+    narrow = off_bearing(_cfg(tmp_path, **{"data.start_yaw_spread_deg": 20.0}))
+    wide = off_bearing(_cfg(tmp_path))
+    assert max(narrow) <= 20.0 + 1e-3
+    assert max(wide) > 60.0
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +127,7 @@ def test_rerun_is_a_noop_and_force_rebuilds(built, monkeypatch):
 
 
 def test_easy_hard_split_is_about_55_percent():
-    cfg = load_config("default", {"data.scale": 0.05})
+    cfg = load_config("default")  # 709 test-seen episodes at scale 0.1
     recs = generate_split(cfg, "test-seen")
     easy = sum(r.difficulty == "easy" for r in recs)
     assert len(recs) == 71
