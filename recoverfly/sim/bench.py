@@ -8,7 +8,8 @@ slots as evaluation steps together (`eval.num_envs`), split over the workers.
 The machine's own ceiling is measured in the same run: as many independent processes as
 workers, each stepping its own env with no IPC at all, started together. Their summed rate over
 one env's rate is what the cores give (shared caches, memory bandwidth, SMT siblings); the
-VectorEnv cannot beat it, and `vector / ceiling` is the share of it that the IPC keeps.
+VectorEnv cannot beat it, and `vector / ceiling` is the share of it that the IPC keeps. The
+workers' busy share (time inside the envs over the wall time) says how long they waited.
 The lockstep ceiling replays the VectorEnv's round trips with a fixed busy-wait of one env
 step in place of the env: what the protocol alone allows, without the envs' varying costs.
 """
@@ -107,12 +108,14 @@ def _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_work
         vec.reset()
         for _ in range(10):
             vec.step([_random_action(rng) for _ in range(num_envs)])
+        vec.busy_seconds()  # from here on
         steps = 0
         t0 = time.perf_counter()
         while time.perf_counter() - t0 < seconds:
             vec.step([_random_action(rng) for _ in range(num_envs)])
             steps += num_envs
-        return steps / (time.perf_counter() - t0)
+        wall = time.perf_counter() - t0
+        return steps / wall, [b / wall for b in vec.busy_seconds()]
 
 
 def _bench_lockstep(cfg, num_workers: int, num_envs: int, step_s: float, seconds: float) -> float:
@@ -145,7 +148,7 @@ def bench_env(
         scene_lookup, object_builder = fixture_scene, fixture_object
     sps, step_s, bare_s, ratio, renders_per_step = _bench_single(cfg, episodes, seconds, scene_lookup, object_builder)
     num_envs = max(num_workers, cfg.eval.num_envs)  # as many slots as evaluation steps together
-    vec_sps = _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_workers, num_envs)
+    vec_sps, busy = _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_workers, num_envs)
     ceiling = _bench_independent(cfg, episodes, seconds, scene_lookup, object_builder, num_workers)
     lockstep = _bench_lockstep(cfg, num_workers, num_envs, step_s, seconds)
     return {
@@ -157,6 +160,7 @@ def bench_env(
         "step_over_render": ratio,
         "workers": num_workers,
         "vector_envs": num_envs,
+        "worker_busy": busy,
         "vector_steps_per_s": vec_sps,
         "vector_over_single": vec_sps / sps,
         "independent_steps_per_s": ceiling,
@@ -177,6 +181,8 @@ def format_bench(r: dict[str, float]) -> str:
         f"step / bare render    {r['step_over_render']:.2f}x (target <= {STEP_TARGET}x)",
         f"{r['workers']} workers             {r['vector_envs']} envs (eval.num_envs): {r['vector_steps_per_s']:.0f} steps/s "
         f"= {r['vector_over_single']:.2f}x one env (target >= {SCALING_TARGET}x)",
+        f"worker busy share     {', '.join(f'{100 * b:.0f}%' for b in r['worker_busy'])} of the wall time inside "
+        f"the envs (the rest: waiting for the slower worker, the pipe, the caller)",
         f"machine ceiling       {r['workers']} independent processes, no IPC: {r['independent_steps_per_s']:.0f} steps/s "
         f"= {r['ceiling_over_single']:.2f}x one env; the workers reach {100 * r['vector_over_ceiling']:.0f}% of it",
         f"lockstep ceiling      the same workers when every env step costs exactly one env's step time "

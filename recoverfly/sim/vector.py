@@ -13,6 +13,7 @@ is re-run from its start: that slot's observation is the episode's first observa
 from __future__ import annotations
 
 import multiprocessing as mp
+import time
 import traceback
 from typing import Any, Callable
 
@@ -39,8 +40,6 @@ def _serve(envs: dict, cmd: str, payload: dict) -> dict:
     if cmd == "step":
         return {s: envs[s].step(a) for s, a in payload.items()}
     if cmd == "spin":  # busy-wait, no env: the benchmark's lockstep round trip at a fixed cost
-        import time
-
         for s, seconds in payload.items():
             end = time.perf_counter() + seconds
             while time.perf_counter() < end:
@@ -55,22 +54,44 @@ def _make_envs(cfg, slots, scene_lookup, object_builder) -> dict:
     return {s: UavVlnEnv(cfg, scene_lookup, object_builder) for s in slots}
 
 
+class _Server:
+    """One backend's envs, answering commands, and the time spent inside them: `busy` returns
+    the seconds served since the last `busy` (what `bench env` compares with the wall time)."""
+
+    def __init__(self, cfg, slots, scene_lookup, object_builder):
+        self.envs = _make_envs(cfg, slots, scene_lookup, object_builder)
+        self.busy_s = 0.0
+
+    def __call__(self, cmd: str, payload: dict):
+        if cmd == "busy":
+            out, self.busy_s = self.busy_s, 0.0
+            return out
+        t0 = time.perf_counter()
+        try:
+            return _serve(self.envs, cmd, payload)
+        finally:
+            self.busy_s += time.perf_counter() - t0
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+
+
 def _worker_main(conn, cfg, slots, scene_lookup, object_builder) -> None:
-    envs = _make_envs(cfg, slots, scene_lookup, object_builder)
+    server = _Server(cfg, slots, scene_lookup, object_builder)
     try:
         while True:
             cmd, payload = conn.recv()
             if cmd == "close":
                 break
             try:
-                conn.send(("ok", _serve(envs, cmd, payload)))
+                conn.send(("ok", server(cmd, payload)))
             except Exception as exc:  # report, keep serving
                 conn.send(("err", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
     except (EOFError, KeyboardInterrupt):
         pass
     finally:
-        for env in envs.values():
-            env.close()
+        server.close()
 
 
 class _InProcess:
@@ -78,19 +99,18 @@ class _InProcess:
 
     def __init__(self, cfg, slots, scene_lookup, object_builder):
         self.slots = slots
-        self.envs = _make_envs(cfg, slots, scene_lookup, object_builder)
+        self.server = _Server(cfg, slots, scene_lookup, object_builder)
         self._result: dict | None = None
 
     def submit(self, cmd: str, payload: dict) -> None:
-        self._result = _serve(self.envs, cmd, payload)
+        self._result = self.server(cmd, payload)
 
     def collect(self) -> dict:
         out, self._result = self._result, None
         return out
 
     def close(self) -> None:
-        for env in self.envs.values():
-            env.close()
+        self.server.close()
 
 
 class _Process:
@@ -260,6 +280,15 @@ class VectorEnv:
         worker CPU: separates the IPC and scheduling cost from the envs' own cost."""
         self._run("spin", {i: seconds_per_slot for i in range(self.num_envs)})
 
+
+    def busy_seconds(self) -> list[float]:
+        """Seconds each backend spent inside its envs since the last call: the rest of the wall
+        time a worker waited (for the slower worker, the pipe, the caller)."""
+        out = []
+        for be in self._backends:
+            be.submit("busy", {})
+            out.append(float(be.collect()))
+        return out
 
     def reset(self) -> list[dict | None]:
         """Ask `episode_source` for every slot and reset; None for an idle slot."""

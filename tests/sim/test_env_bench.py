@@ -11,6 +11,7 @@ def test_bench_env_reports_all_figures():
     r = bench_env(cfg, seconds=0.3)
     assert r["single_steps_per_s"] > 0 and r["vector_steps_per_s"] > 0 and r["workers"] == 2
     assert r["vector_envs"] == 8  # eval.num_envs of the default config
+    assert len(r["worker_busy"]) == 2 and all(0 < b <= 1 for b in r["worker_busy"])
     assert r["step_over_render"] == pytest.approx(r["step_ms"] / (r["bare_render_ms"] * r["renders_per_step"]))
     assert r["vector_over_single"] == r["vector_steps_per_s"] / r["single_steps_per_s"]
     assert 1.0 <= r["renders_per_step"] <= 2.0
@@ -20,4 +21,4 @@ def test_bench_env_reports_all_figures():
     # busy-waiting one env step per slot cannot beat 2 workers' worth of CPU
     assert 0 < r["lockstep_over_single"] <= 2.2
     text = format_bench(r)
-    assert "target <= 1.25x" in text and "target >= 1.7x" in text and "machine ceiling" in text and "lockstep ceiling" in text
+    assert "target <= 1.25x" in text and "target >= 1.7x" in text and "machine ceiling" in text and "lockstep ceiling" in text and "busy share" in text

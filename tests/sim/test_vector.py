@@ -143,6 +143,20 @@ def test_spin_is_one_lockstep_round_trip_of_fixed_cost():
     assert 0.04 <= elapsed < 0.5
 
 
+def test_busy_seconds_count_the_time_inside_the_envs_only():
+    cfg = RecoverflyConfig().with_overrides({"sim.image_size": 32})
+    for workers in (0, 2):
+        with VectorEnv(cfg, num_envs=4, num_workers=workers, episode_source=lambda _slot: None) as vec:
+            vec.spin(0.0)
+            vec.busy_seconds()  # from here on
+            vec.spin(0.02)
+            busy = vec.busy_seconds()
+            assert len(busy) == (1 if workers == 0 else 2)
+            per_backend = 0.08 if workers == 0 else 0.04  # 4 slots in one backend, or 2 in each
+            assert all(per_backend <= b < per_backend + 0.1 for b in busy)
+            assert vec.busy_seconds() == [0.0] * len(busy)  # the query resets the count
+
+
 def test_auto_resets_ask_the_episode_source_in_slot_order():
     """Backends reset their finished slots as soon as their own step is in; the source is still
     asked in slot order, in-process and with workers alike (what makes rollouts deterministic)."""
