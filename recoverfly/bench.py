@@ -51,7 +51,6 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     import tempfile
     from pathlib import Path
 
-    import numpy as np
     import torch
 
     from recoverfly.policy.model import enable_lora

@@ -19,7 +19,8 @@ import torch
 from recoverfly.config import RecoverflyConfig
 from recoverfly.errors import UserError
 from recoverfly.progress import Bars
-from recoverfly.rl.loop import STATE_FILE, TrainLoop, configure_torch, seed_everything, state_meta, write_json
+from recoverfly.io import write_json
+from recoverfly.rl.loop import STATE_FILE, TrainLoop, configure_torch, seed_everything, state_meta
 from recoverfly.rl.rollout import policy_obs
 
 DIRECTION_PHRASES = ("straight ahead", "forward-right", "to your right", "to your right rear",

@@ -17,7 +17,6 @@ import numpy as np
 import torch
 
 from recoverfly.errors import UserError
-from recoverfly.io import write_json  # noqa: F401 (bc and trainer import it from here)
 from recoverfly.rl.distributed import DistContext
 
 STATE_FILE = "train_state.pt"

@@ -22,8 +22,8 @@ from recoverfly.config import RecoverflyConfig
 from recoverfly.errors import MissingPrerequisite, UserError
 from recoverfly.progress import Bars
 from recoverfly.rl.distributed import init_distributed
-from recoverfly.rl.loop import (LOG_FILE, STATE_FILE, TrainLoop, configure_torch, seed_everything, state_meta,
-                                write_json)
+from recoverfly.io import write_json
+from recoverfly.rl.loop import LOG_FILE, STATE_FILE, TrainLoop, configure_torch, seed_everything, state_meta
 from recoverfly.rl.rollout import Collector, event_counts, mean_or_zero
 
 POLICY_DIR = "policy"

@@ -5,8 +5,9 @@ centred on the origin. Blocks hold axis-aligned box buildings (a mix of low ones
 flown over and tall ones above the default 60 m ceiling) or parks with trees; streets carry
 poles and trees as thin obstacles. Styles differ in block size, street width, height mix,
 palette and the amount of greenery. The unseen-map scenes use styles of their own (harbour,
-campus) that no training scene has, as TravelUAV's unseen maps are new environments. Everything follows from (style, seed, city size), so the
-same config gives the same scene in every process.
+campus) that no training scene has, as TravelUAV's unseen maps are new environments.
+Everything follows from (style, seed, city size), so the same config gives the same scene in
+every process.
 """
 
 from __future__ import annotations
