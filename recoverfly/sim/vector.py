@@ -5,7 +5,7 @@ Same-step auto-reset: when slot i's episode ends, `infos[i]` carries `final_obse
 is the first one of the slot's next episode from `episode_source(i)` (or None: the slot idles).
 
 Workers (`num_workers > 0`) are 'spawn' processes, each holding a contiguous share of the
-slots and talking over a pipe. A worker that dies is restarted and every episode it was running
+slots and talking over a pipe; the camera images come back through shared memory (`ObsBuffer`). A worker that dies is restarted and every episode it was running
 is re-run from its start: that slot's observation is the episode's first observation again and
 `infos[i]["restarted"] = True` (the caller discards the partial trajectory). Nothing is dropped.
 """
@@ -21,6 +21,7 @@ import numpy as np
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EpisodeRecord
+from recoverfly.sim.obs_buffer import ObsBuffer
 
 EpisodeSource = Callable[[int], EpisodeRecord | None]
 POLL_S = 0.05
@@ -77,7 +78,7 @@ class _Server:
             env.close()
 
 
-def _worker_main(conn, cfg, slots, scene_lookup, object_builder) -> None:
+def _worker_main(conn, cfg, slots, scene_lookup, object_builder, buffer: ObsBuffer) -> None:
     server = _Server(cfg, slots, scene_lookup, object_builder)
     try:
         while True:
@@ -85,7 +86,7 @@ def _worker_main(conn, cfg, slots, scene_lookup, object_builder) -> None:
             if cmd == "close":
                 break
             try:
-                conn.send(("ok", server(cmd, payload)))
+                conn.send(("ok", buffer.pack(cmd, server(cmd, payload))))
             except Exception as exc:  # report, keep serving
                 conn.send(("err", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
     except (EOFError, KeyboardInterrupt):
@@ -118,14 +119,16 @@ class _Process:
 
     def __init__(self, ctx, cfg, slots, scene_lookup, object_builder):
         self.slots = slots
+        self.buffer = ObsBuffer(ctx, cfg.sim.image_size, slots)  # outlives restarts
         self._args = (ctx, cfg, slots, scene_lookup, object_builder)
+        self._cmd = ""
         self._start()
 
     def _start(self) -> None:
         ctx, cfg, slots, scene_lookup, object_builder = self._args
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_main, args=(child, cfg, slots, scene_lookup, object_builder),
-                                daemon=True)
+        self.proc = ctx.Process(target=_worker_main,
+                                args=(child, cfg, slots, scene_lookup, object_builder, self.buffer), daemon=True)
         self.proc.start()
         child.close()  # so the parent sees EOF when the worker dies
 
@@ -134,6 +137,7 @@ class _Process:
         self._start()
 
     def submit(self, cmd: str, payload: dict) -> None:
+        self._cmd = cmd
         try:
             self.conn.send((cmd, payload))
         except (BrokenPipeError, ConnectionError, OSError) as exc:
@@ -149,7 +153,7 @@ class _Process:
             raise ConnectionError("worker died") from exc
         if status == "err":
             raise EnvWorkerError(out)
-        return out
+        return self.buffer.unpack(self._cmd, out)
 
     def close(self, timeout: float = 5.0) -> None:
         if self.proc.is_alive():

@@ -48,17 +48,25 @@ def test_same_step_auto_reset_and_idle_slots():
             vec.step([None, None])
 
 
+IMAGES = ("front_rgb", "down_rgb", "front_depth")
+
+
+def _images(obs):
+    return None if obs is None else {k: obs[k].copy() for k in IMAGES}
+
+
 def _script(vec, n_steps):
-    """Fixed actions; returns everything observable."""
+    """Fixed actions; returns everything observable (rewards, flags, episodes, every image of
+    every observation, including the final observation of a slot that reset in the same step)."""
     trace = []
     obs = vec.reset()
-    trace.append([o["front_rgb"].copy() if o is not None else None for o in obs])
+    trace.append([_images(o) for o in obs])
     for k in range(n_steps):
         actions = [act(1.0 + 0.5 * i, 0.2 * (k % 3 - 1), 0.1 * i) if obs[i] is not None else None
                    for i in range(vec.num_envs)]
         obs, rew, te, tr, infos = vec.step(actions)
         trace.append((rew.tolist(), te.tolist(), tr.tolist(), [i.get("episode") for i in infos],
-                      [o["front_depth"].copy() if o is not None else None for o in obs]))
+                      [_images(o) for o in obs] + [_images(i.get("final_observation")) for i in infos]))
     return trace
 
 
@@ -69,7 +77,9 @@ def _assert_same(t1, t2):
         for x, y in zip(a[4], b[4]):
             assert (x is None) == (y is None)
             if x is not None:
-                np.testing.assert_array_equal(x, y)
+                for key in IMAGES:
+                    assert x[key].dtype == y[key].dtype
+                    np.testing.assert_array_equal(x[key], y[key])
 
 
 def test_workers_match_in_process_and_a_killed_worker_is_restarted():
@@ -77,6 +87,8 @@ def test_workers_match_in_process_and_a_killed_worker_is_restarted():
     with VectorEnv(CFG, 3, 0, queues(eps), fixture_scene, fixture_object) as vec:
         ref = _script(vec, 14)
     assert sum(1 for step in ref[1:] for e in step[3] if e) == 6  # every episode finished
+    finals = [x for step in ref[1:] for x in step[4][3:] if x is not None]
+    assert len(finals) == 6 and all(f["front_rgb"].any() for f in finals)  # real images, compared below
     with VectorEnv(CFG, 3, 2, queues(eps), fixture_scene, fixture_object) as vec:
         _assert_same(ref, _script(vec, 14))
 
