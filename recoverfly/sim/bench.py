@@ -1,9 +1,14 @@
-"""`bench_env`: env steps/s (one in-process env, 2-worker VectorEnv) against the bare render.
+"""`bench_env`: env steps/s (one env, one process, 2-worker VectorEnv) against the bare render.
 
 The bare render is the two getCameraImage calls alone, replayed at every pose the env rendered
-(steps and resets) in the last episode's world, so step/bare = env time / bare render time. Targets (printed,
-not asserted): step <= 1.25 x bare render, 2 workers >= 1.7 x one env. The VectorEnv runs as many
-slots as evaluation steps together (`eval.num_envs`), split over the workers.
+(steps and resets) in the last episode's world, so step/bare = env time / bare render time. The
+VectorEnv runs as many slots as evaluation steps together (`eval.num_envs`), split over the
+workers, and its baseline is the same slots stepped in one process (`num_workers=0`): what the
+workers buy. Targets (printed, not asserted): step <= 1.25 x bare render, 2 workers >= 1.7 x one
+process with the same envs. The ratio over one env alone is printed too; it also carries the
+cost of many PyBullet clients in one process, measured as the bare render of one pose on a
+worker's share of clients in turn over the same render on one client (the renderer's per-client
+data no longer stays in the core's caches), which in-process and worker envs both pay.
 
 The machine's own ceiling is measured in the same run: as many independent processes as
 workers, each stepping its own env with no IPC at all, started together. Their summed rate over
@@ -118,6 +123,32 @@ def _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_work
         return steps / wall, [b / wall for b in vec.busy_seconds()]
 
 
+def _bench_clients_render(cfg, episodes, clients: int, seconds: float, scene_lookup, object_builder) -> float:
+    """Bare render of one pose on `clients` PyBullet clients in turn over the same on one client."""
+    from recoverfly.sim.env import UavVlnEnv
+
+    envs = [UavVlnEnv(cfg, scene_lookup, object_builder) for _ in range(clients)]
+    try:
+        for env in envs:
+            env.reset(options={"episode": episodes[0]})
+        pose = envs[0].pose
+
+        def per_render(worlds) -> float:
+            for w in worlds:  # warm-up
+                w.bare_render(pose)
+            n, t0 = 0, time.perf_counter()
+            while time.perf_counter() - t0 < seconds / 2:
+                for w in worlds:
+                    w.bare_render(pose)
+                n += len(worlds)
+            return (time.perf_counter() - t0) / n
+
+        return per_render([e.world for e in envs]) / per_render([envs[0].world])
+    finally:
+        for env in envs:
+            env.close()
+
+
 def _bench_lockstep(cfg, num_workers: int, num_envs: int, step_s: float, seconds: float) -> float:
     """Steps/s of the lockstep VectorEnv when every env step costs exactly `step_s` (no env)."""
     from recoverfly.sim.vector import VectorEnv
@@ -149,6 +180,9 @@ def bench_env(
     sps, step_s, bare_s, ratio, renders_per_step = _bench_single(cfg, episodes, seconds, scene_lookup, object_builder)
     num_envs = max(num_workers, cfg.eval.num_envs)  # as many slots as evaluation steps together
     vec_sps, busy = _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_workers, num_envs)
+    inproc_sps, _ = _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, 0, num_envs)
+    share = -(-num_envs // num_workers)  # the slots of one worker
+    clients_render = _bench_clients_render(cfg, episodes, share, seconds, scene_lookup, object_builder)
     ceiling = _bench_independent(cfg, episodes, seconds, scene_lookup, object_builder, num_workers)
     lockstep = _bench_lockstep(cfg, num_workers, num_envs, step_s, seconds)
     return {
@@ -163,6 +197,11 @@ def bench_env(
         "worker_busy": busy,
         "vector_steps_per_s": vec_sps,
         "vector_over_single": vec_sps / sps,
+        "inprocess_steps_per_s": inproc_sps,
+        "inprocess_over_single": inproc_sps / sps,
+        "vector_over_inprocess": vec_sps / inproc_sps,
+        "worker_clients": share,
+        "clients_render_over_one": clients_render,
         "independent_steps_per_s": ceiling,
         "ceiling_over_single": ceiling / sps,
         "vector_over_ceiling": vec_sps / ceiling,
@@ -179,8 +218,13 @@ def format_bench(r: dict[str, float]) -> str:
         f"{r['renders_per_step']:.2f} renders/step incl. resets)",
         f"bare render           {r['bare_render_ms']:.2f} ms (front RGB-D + down RGB)",
         f"step / bare render    {r['step_over_render']:.2f}x (target <= {STEP_TARGET}x)",
-        f"{r['workers']} workers             {r['vector_envs']} envs (eval.num_envs): {r['vector_steps_per_s']:.0f} steps/s "
-        f"= {r['vector_over_single']:.2f}x one env (target >= {SCALING_TARGET}x)",
+        f"1 process             {r['vector_envs']} envs (eval.num_envs): {r['inprocess_steps_per_s']:.0f} steps/s "
+        f"= {r['inprocess_over_single']:.2f}x one env",
+        f"{r['workers']} workers             the same {r['vector_envs']} envs: {r['vector_steps_per_s']:.0f} steps/s "
+        f"= {r['vector_over_inprocess']:.2f}x 1 process (target >= {SCALING_TARGET}x), "
+        f"{r['vector_over_single']:.2f}x one env",
+        f"many clients          a render on {r['worker_clients']} PyBullet clients in turn (one worker's share) costs "
+        f"{r['clients_render_over_one']:.2f}x the same render on one client",
         f"worker busy share     {', '.join(f'{100 * b:.0f}%' for b in r['worker_busy'])} of the wall time inside "
         f"the envs (the rest: waiting for the slower worker, the pipe, the caller)",
         f"machine ceiling       {r['workers']} independent processes, no IPC: {r['independent_steps_per_s']:.0f} steps/s "

@@ -14,6 +14,11 @@ def test_bench_env_reports_all_figures():
     assert len(r["worker_busy"]) == 2 and all(0 < b <= 1 for b in r["worker_busy"])
     assert r["step_over_render"] == pytest.approx(r["step_ms"] / (r["bare_render_ms"] * r["renders_per_step"]))
     assert r["vector_over_single"] == r["vector_steps_per_s"] / r["single_steps_per_s"]
+    # the scaling baseline: the same slots in one process
+    assert r["inprocess_steps_per_s"] > 0
+    assert r["vector_over_inprocess"] == r["vector_steps_per_s"] / r["inprocess_steps_per_s"]
+    assert r["inprocess_over_single"] == r["inprocess_steps_per_s"] / r["single_steps_per_s"]
+    assert r["worker_clients"] == 4 and r["clients_render_over_one"] > 0
     assert 1.0 <= r["renders_per_step"] <= 2.0
     assert r["independent_steps_per_s"] > 0
     assert r["ceiling_over_single"] == r["independent_steps_per_s"] / r["single_steps_per_s"]
@@ -22,3 +27,4 @@ def test_bench_env_reports_all_figures():
     assert 0 < r["lockstep_over_single"] <= 2.2
     text = format_bench(r)
     assert "target <= 1.25x" in text and "target >= 1.7x" in text and "machine ceiling" in text and "lockstep ceiling" in text and "busy share" in text
+    assert "x 1 process (target >= 1.7x)" in text and "4 PyBullet clients in turn" in text
