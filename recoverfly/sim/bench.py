@@ -1,7 +1,8 @@
 """`bench_env`: env steps/s (one env, one process, 2-worker VectorEnv) against the bare render.
 
 The bare render is the two getCameraImage calls alone, replayed at every pose the env rendered
-(steps and resets) in the last episode's world, so step/bare = env time / bare render time. The
+(steps and resets) right after each timed turn, in the last episode's world, so step/bare = env
+time / bare render time. The
 VectorEnv runs as many slots as evaluation steps together (`eval.num_envs`), split over the
 workers, and its baseline is the same slots stepped in one process (`num_workers=0`): what the
 workers buy. Targets (printed, not asserted): step <= 1.25 x bare render, 2 workers >= 1.7 x one
@@ -10,8 +11,10 @@ cost of many PyBullet clients in one process, measured as the bare render of one
 worker's share of clients in turn over the same render on one client (the renderer's per-client
 data no longer stays in the core's caches), which in-process and worker envs both pay.
 
-The machine's own ceiling is measured in the same run: as many independent processes as
-workers, each stepping its own env with no IPC at all, started together. Their summed rate over
+The one env, the one process and the workers are timed in interleaved turns (5 of each), so a
+slow spell of the machine falls on all three. The machine's own ceiling is measured in the same
+run: as many independent processes as workers, each stepping its own env with no IPC at all,
+started together. Their summed rate over
 one env's rate is what the cores give (shared caches, memory bandwidth, SMT siblings); the
 VectorEnv cannot beat it, and `vector / ceiling` is the share of it that the IPC keeps. The
 workers' busy share (time inside the envs over the wall time) says how long they waited.
@@ -50,42 +53,99 @@ def _cycle(episodes: Sequence[EpisodeRecord]):
     return source
 
 
-def _bench_single(cfg, episodes, seconds, scene_lookup, object_builder):
-    from recoverfly.sim.env import UavVlnEnv
+class _OneEnv:
+    """One env stepped with random commands, timed in turns, with the bare render of its poses."""
 
-    env = UavVlnEnv(cfg, scene_lookup, object_builder)
-    rng = np.random.default_rng(0)
-    source = _cycle(episodes)
-    env.reset(options={"episode": source(0)})
-    for _ in range(20):  # warm-up (shape caches, first scene)
-        _, _, te, tr, _ = env.step(_random_action(rng))
-        if te or tr:
-            env.reset(options={"episode": source(0)})
-    poses, steps, renders = [], 0, 0
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        _, _, te, tr, _ = env.step(_random_action(rng))
-        poses.append(env.pose)
-        steps += 1
-        renders += 1
-        if te or tr:
-            env.reset(options={"episode": source(0)})
-            poses.append(env.pose)
-            renders += 1
-    elapsed = time.perf_counter() - t0
-    # Bare render at the same poses, same world (the last scene).
-    world = env.world
-    t1 = time.perf_counter()
-    for pose in poses:
-        world.bare_render(pose)
-    bare_total = time.perf_counter() - t1
-    env.close()
-    return steps / elapsed, elapsed / steps, bare_total / len(poses), elapsed / bare_total, renders / steps
+    def __init__(self, cfg, episodes, scene_lookup, object_builder):
+        from recoverfly.sim.env import UavVlnEnv
+
+        self.env = UavVlnEnv(cfg, scene_lookup, object_builder)
+        self.rng = np.random.default_rng(0)
+        self.source = _cycle(episodes)
+        self._reset()
+        for _ in range(20):  # warm-up (shape caches, first scene)
+            if self._step():
+                self._reset()
+        self.steps = self.renders = 0
+        self.elapsed = self.bare_s = 0.0
+
+    def _reset(self) -> None:
+        self.env.reset(options={"episode": self.source(0)})
+
+    def _step(self) -> bool:
+        _, _, te, tr, _ = self.env.step(_random_action(self.rng))
+        return bool(te or tr)
+
+    def run(self, seconds: float) -> None:
+        """Step for `seconds`, then replay the bare render at the poses of this turn at once, so
+        that each turn's step time and bare render time see the same state of the machine."""
+        poses = []
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            done = self._step()
+            poses.append(self.env.pose)
+            self.steps += 1
+            if done:
+                self._reset()
+                poses.append(self.env.pose)
+        self.elapsed += time.perf_counter() - t0
+        world = self.env.world  # the bare render in the last episode's world
+        t1 = time.perf_counter()
+        for pose in poses:
+            world.bare_render(pose)
+        self.bare_s += time.perf_counter() - t1
+        self.renders += len(poses)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class _Vector:
+    """A VectorEnv stepped with random commands, timed in windows (the workers idle between)."""
+
+    def __init__(self, cfg, episodes, scene_lookup, object_builder, num_workers: int, num_envs: int):
+        from recoverfly.sim.vector import VectorEnv
+
+        self.rng = np.random.default_rng(1)
+        self.vec = VectorEnv(cfg, num_envs, num_workers, _cycle(episodes), scene_lookup, object_builder)
+        self.vec.reset()
+        for _ in range(10):
+            self._step()
+        self.vec.busy_seconds()  # from here on
+        self.steps = 0
+        self.elapsed = 0.0
+
+    def _step(self) -> None:
+        self.vec.step([_random_action(self.rng) for _ in range(self.vec.num_envs)])
+
+    def run(self, seconds: float) -> None:
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            self._step()
+            self.steps += self.vec.num_envs
+        self.elapsed += time.perf_counter() - t0
+
+    def busy_shares(self) -> list[float]:
+        return [b / self.elapsed for b in self.vec.busy_seconds()]
+
+    def close(self) -> None:
+        self.vec.close()
+
+
+def _interleaved(runners, seconds: float, rounds: int = 5) -> None:
+    """Run each runner for `seconds` in all, in turns of seconds / rounds, so that a slow spell
+    of the machine falls on all of them and their ratios stay comparable."""
+    for _ in range(rounds):
+        for runner in runners:
+            runner.run(seconds / rounds)
 
 
 def _independent_worker(cfg, episodes, seconds, scene_lookup, object_builder, barrier, results) -> None:
+    one = _OneEnv(cfg, episodes, scene_lookup, object_builder)
     barrier.wait()  # all processes step at the same time
-    results.put(_bench_single(cfg, episodes, seconds, scene_lookup, object_builder)[0])
+    one.run(seconds)
+    results.put(one.steps / one.elapsed)
+    one.close()
 
 
 def _bench_independent(cfg, episodes, seconds, scene_lookup, object_builder, processes: int) -> float:
@@ -103,24 +163,6 @@ def _bench_independent(cfg, episodes, seconds, scene_lookup, object_builder, pro
     for p in procs:
         p.join()
     return float(sum(rates))
-
-
-def _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_workers, num_envs):
-    from recoverfly.sim.vector import VectorEnv
-
-    rng = np.random.default_rng(1)
-    with VectorEnv(cfg, num_envs, num_workers, _cycle(episodes), scene_lookup, object_builder) as vec:
-        vec.reset()
-        for _ in range(10):
-            vec.step([_random_action(rng) for _ in range(num_envs)])
-        vec.busy_seconds()  # from here on
-        steps = 0
-        t0 = time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            vec.step([_random_action(rng) for _ in range(num_envs)])
-            steps += num_envs
-        wall = time.perf_counter() - t0
-        return steps / wall, [b / wall for b in vec.busy_seconds()]
 
 
 def _bench_clients_render(cfg, episodes, clients: int, seconds: float, scene_lookup, object_builder) -> float:
@@ -177,10 +219,19 @@ def bench_env(
 
         episodes = city_episodes(16)
         scene_lookup, object_builder = fixture_scene, fixture_object
-    sps, step_s, bare_s, ratio, renders_per_step = _bench_single(cfg, episodes, seconds, scene_lookup, object_builder)
     num_envs = max(num_workers, cfg.eval.num_envs)  # as many slots as evaluation steps together
-    vec_sps, busy = _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, num_workers, num_envs)
-    inproc_sps, _ = _bench_vector(cfg, episodes, seconds, scene_lookup, object_builder, 0, num_envs)
+    one = _OneEnv(cfg, episodes, scene_lookup, object_builder)
+    vector = _Vector(cfg, episodes, scene_lookup, object_builder, num_workers, num_envs)
+    inproc = _Vector(cfg, episodes, scene_lookup, object_builder, 0, num_envs)
+    try:
+        _interleaved([one, vector, inproc], seconds)
+        busy = vector.busy_shares()
+    finally:
+        for runner in (one, vector, inproc):
+            runner.close()
+    sps, step_s = one.steps / one.elapsed, one.elapsed / one.steps
+    bare_s, ratio, renders_per_step = one.bare_s / one.renders, one.elapsed / one.bare_s, one.renders / one.steps
+    vec_sps, inproc_sps = vector.steps / vector.elapsed, inproc.steps / inproc.elapsed
     share = -(-num_envs // num_workers)  # the slots of one worker
     clients_render = _bench_clients_render(cfg, episodes, share, seconds, scene_lookup, object_builder)
     ceiling = _bench_independent(cfg, episodes, seconds, scene_lookup, object_builder, num_workers)
