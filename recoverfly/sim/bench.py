@@ -2,24 +2,24 @@
 
 The bare render is the two getCameraImage calls alone, replayed at every pose the env rendered
 (steps and resets) right after each timed turn, in the last episode's world, so step/bare = env
-time / bare render time. The
-VectorEnv runs as many slots as evaluation steps together (`eval.num_envs`), split over the
-workers, and its baseline is the same slots stepped in one process (`num_workers=0`): what the
-workers buy. Targets (printed, not asserted): step <= 1.25 x bare render, 2 workers >= 1.7 x one
-process with the same envs. The ratio over one env alone is printed too; it also carries the
-cost of many PyBullet clients in one process, measured as the bare render of one pose on a
-worker's share of clients in turn over the same render on one client (the renderer's per-client
-data no longer stays in the core's caches), which in-process and worker envs both pay.
+time / bare render time. The VectorEnv runs as many slots as evaluation steps together
+(`eval.num_envs`), split over the workers, and its baseline is the same slots stepped in one
+process (`num_workers=0`): what the workers buy. Targets (printed, not asserted): step <= 1.25 x
+bare render, 2 workers >= 1.7 x one process with the same envs. The ratio over one env alone is
+printed too; it also carries the cost of many PyBullet clients in one process, measured as the
+bare render of one pose on a worker's share of clients in turn over the same render on one
+client (presumably the renderer's per-client data leaving the core's caches), which in-process
+and worker envs pay alike.
 
 The one env, the one process and the workers are timed in interleaved turns (5 of each), so a
 slow spell of the machine falls on all three. The machine's own ceiling is measured in the same
 run: as many independent processes as workers, each stepping its own env with no IPC at all,
-started together. Their summed rate over
-one env's rate is what the cores give (shared caches, memory bandwidth, SMT siblings); the
-VectorEnv cannot beat it, and `vector / ceiling` is the share of it that the IPC keeps. The
-workers' busy share (time inside the envs over the wall time) says how long they waited.
-The lockstep ceiling replays the VectorEnv's round trips with a fixed busy-wait of one env
-step in place of the env: what the protocol alone allows, without the envs' varying costs.
+started together. Their summed rate over one env's rate is what the cores give (shared caches,
+memory bandwidth, SMT siblings); the VectorEnv cannot beat it, and `vector / ceiling` is the
+share of it that the IPC keeps. The workers' busy share (time inside the envs over the wall
+time) says how long they waited. The lockstep ceiling replays the VectorEnv's round trips with
+a fixed busy-wait of one env step in place of the env: what the protocol alone allows, without
+the envs' varying costs.
 """
 
 from __future__ import annotations
@@ -101,7 +101,7 @@ class _OneEnv:
 
 
 class _Vector:
-    """A VectorEnv stepped with random commands, timed in windows (the workers idle between)."""
+    """A VectorEnv stepped with random commands, timed in turns (its workers idle in between)."""
 
     def __init__(self, cfg, episodes, scene_lookup, object_builder, num_workers: int, num_envs: int):
         from recoverfly.sim.vector import VectorEnv

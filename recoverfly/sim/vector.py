@@ -5,8 +5,9 @@ Same-step auto-reset: when slot i's episode ends, `infos[i]` carries `final_obse
 is the first one of the slot's next episode from `episode_source(i)` (or None: the slot idles).
 
 Workers (`num_workers > 0`) are 'spawn' processes, each holding a contiguous share of the
-slots and talking over a pipe; the camera images come back through shared memory (`ObsBuffer`). A worker that dies is restarted and every episode it was running
-is re-run from its start: that slot's observation is the episode's first observation again and
+slots and talking over a pipe; the camera images come back through shared memory
+(`ObsBuffer`). A worker that dies is restarted and every episode it was running is re-run from
+its start: that slot's observation is the episode's first observation again and
 `infos[i]["restarted"] = True` (the caller discards the partial trajectory). Nothing is dropped.
 """
 
