@@ -9,7 +9,7 @@ LaTeX or CSV. Builders never drop a missing or incomplete input: the row stays, 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal, Mapping, Sequence
+from typing import Any, Callable, Literal, Mapping, Sequence
 
 from recoverfly.eval.metrics import EVAL_SPLIT_NAMES
 
@@ -202,6 +202,22 @@ def _seeds_by_split(entries: Sequence[Entry], seeds: Sequence[str] | None) -> di
     return {s: expected_seeds(entries, s) for s in EVAL_SPLIT_NAMES}
 
 
+def _sr_rows(table: Table, init: Entry | None, entries: Sequence[Entry], seeds: dict[str, list[str]],
+             leading: Callable[[Entry | None], list[Cell]] = lambda e: []) -> None:
+    """The initial policy's row (unranked, the reference) if given, then one row per entry with
+    its change against it; `leading(entry)` gives the cells between label and SR (None: init)."""
+    base = None
+    if init is not None:
+        base, cells, note = _sr_row(init, seeds, None)
+        table.rows.append(Row([Cell(init.label)] + leading(None) + cells, ranked=False, note=note))
+    for i, e in enumerate(entries):
+        _, cells, note = _sr_row(e, seeds, base)
+        table.rows.append(Row([Cell(e.label)] + leading(e) + cells, rule_before=init is not None and i == 0,
+                              note=note))
+    if init is not None:
+        table.notes.append(f"Parenthesised values: change vs {init.label}; Avg. is the unweighted mean of the splits.")
+
+
 COMPONENT_LABELS = {
     "failure_replay": "Failure Replay",
     "replay": "Failure Replay",
@@ -227,13 +243,13 @@ def ablation_table(init: Entry, variants: Sequence[Entry], components: Sequence[
     columns += _sr_columns("Success Rate (%)")
     seeds = _seeds_by_split([init, *variants], seeds)
     table = Table("ablations", "Incremental ablation (full-split SR, %)", columns)
-    base, cells, note = _sr_row(init, seeds, None)
-    table.rows.append(Row([Cell(init.label)] + [Cell(None) for _ in components] + cells, ranked=False, note=note))
-    for i, v in enumerate(variants):
-        _, cells, note = _sr_row(v, seeds, base)
-        checks = [Cell(bool(v.components[k]) if k in v.components else None) for k in components]
-        table.rows.append(Row([Cell(v.label)] + checks + cells, rule_before=i == 0, note=note))
-    table.notes.append(f"Parenthesised values: change vs {init.label}; Avg. is the unweighted mean of the splits.")
+
+    def checks(v: Entry | None) -> list[Cell]:
+        if v is None:
+            return [Cell(None) for _ in components]
+        return [Cell(bool(v.components[k]) if k in v.components else None) for k in components]
+
+    _sr_rows(table, init, variants, seeds, checks)
     return rank_columns(table)
 
 
@@ -245,16 +261,8 @@ def sampling_table(entries: Sequence[Entry], seeds: Sequence[str] | None = None,
     change against it, as in the ablation table."""
     table = Table("sampling", "Scene-sampling strategies (full-split SR, %)",
                   [Column("strategy", "Sampling Strategy", align="left")] + _sr_columns())
-    seeds = _seeds_by_split([*([init] if init else []), *entries], seeds)
-    base = None
-    if init is not None:
-        base, cells, note = _sr_row(init, seeds, None)
-        table.rows.append(Row([Cell(init.label)] + cells, ranked=False, note=note))
-    for i, e in enumerate(entries):
-        _, cells, note = _sr_row(e, seeds, base)
-        table.rows.append(Row([Cell(e.label)] + cells, rule_before=init is not None and i == 0, note=note))
-    if init is not None:
-        table.notes.append(f"Parenthesised values: change vs {init.label}; Avg. is the unweighted mean of the splits.")
+    seeds = _seeds_by_split([e for e in (init, *entries) if e is not None], seeds)
+    _sr_rows(table, init, entries, seeds)
     return rank_columns(table)
 
 

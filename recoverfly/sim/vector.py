@@ -240,6 +240,12 @@ class VectorEnv:
         except ConnectionError:
             return False
 
+    def _send_all(self, cmd: str, payload: dict[int, Any]) -> tuple[dict[int, dict[int, Any]], dict[int, bool]]:
+        """Send `cmd` for the given slots to all their backends at once: the parts by backend
+        (in slot order) and whether each was sent (False: that backend's pipe is closed)."""
+        parts = self._by_backend(payload)
+        return parts, {b: self._send(b, cmd, part) for b, part in parts.items()}
+
     def _receive(self, b: int, sent: bool) -> tuple[dict[int, Any], set[int]]:
         """Backend b's results; if it crashed, it is restarted and all its active episodes
         re-run from their start (their results are then (obs, info) of the reset; the slots
@@ -254,8 +260,7 @@ class VectorEnv:
 
     def _run(self, cmd: str, payload: dict[int, Any]) -> tuple[dict[int, Any], set[int]]:
         """Send `cmd` for the given slots to their backends at once and gather the results."""
-        parts = self._by_backend(payload)
-        sent = {b: self._send(b, cmd, part) for b, part in parts.items()}
+        parts, sent = self._send_all(cmd, payload)
         results: dict[int, Any] = {}
         restarted: set[int] = set()
         for b in parts:
@@ -284,7 +289,6 @@ class VectorEnv:
         """One lockstep round trip in which every slot costs exactly `seconds_per_slot` of
         worker CPU: separates the IPC and scheduling cost from the envs' own cost."""
         self._run("spin", {i: seconds_per_slot for i in range(self.num_envs)})
-
 
     def busy_seconds(self) -> list[float]:
         """Seconds each backend spent inside its envs since the last call: the rest of the wall
@@ -318,8 +322,7 @@ class VectorEnv:
             if a is None:
                 raise ValueError(f"slot {i} runs an episode but got no action")
             payload[i] = a
-        parts = self._by_backend(payload)
-        sent = {b: self._send(b, "step", part) for b, part in parts.items()}
+        parts, sent = self._send_all("step", payload)
         resets: dict[int, tuple[dict[int, EpisodeRecord], bool]] = {}
         for b in parts:
             results, restarted = self._receive(b, sent[b])

@@ -13,6 +13,7 @@ import torch
 
 from recoverfly.config import load_config
 from recoverfly.errors import UserError
+from recoverfly.rl.ppo import update_passes
 from recoverfly.rl.trainer import train_stage
 
 TIMING_KEYS = {"rollout_s", "update_s"}
@@ -112,8 +113,6 @@ def test_fresh_task_budget_ends_the_stage_early(tiny_run, tmp_path):
     n_train = sum(1 for _ in (cfg.data_dir / "train.jsonl").open())
     cap = max(1, round(n_train * 0.05) // 2)
     assert lines[-1]["fresh_tasks"] == cap and len(lines) < 5
-    from recoverfly.rl.ppo import update_passes
-
     assert lines[-1]["transitions"] < cfg.ppo.global_batch  # the cap cut the last epoch short
     for rec in lines:  # ... and that epoch takes proportionally fewer passes
         assert rec["passes"] == update_passes(cfg.ppo.update_epochs, rec["transitions"], cfg.ppo.global_batch)
