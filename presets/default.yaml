@@ -19,6 +19,7 @@ ppo:
   # with replays); it ends each stage after about 7 epochs, before rollout_epochs.
   fresh_fraction: 0.25
   rollout_epochs: 8
+  rollout: episodes    # whole episodes per epoch (the published results); 8 steps per slot would finish few
   global_batch: 128    # 16 envs play >= 16 complete episodes per epoch: ~600 transitions
   minibatch: 32
   update_epochs: 4

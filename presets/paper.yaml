@@ -13,7 +13,7 @@ policy:
   value_hidden: 1024
 ppo:
   rollout_epochs: 100
-  global_batch: 320
+  global_batch: 320    # rollout=steps (the default): 10 steps per env slot per epoch, episodes go on
   minibatch: 8
   num_envs: 32
   temperature: 0.6

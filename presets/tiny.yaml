@@ -24,6 +24,7 @@ bc:
   max_episodes: 8
 ppo:
   rollout_epochs: 2
+  rollout: episodes    # whole episodes per epoch: 8 steps per slot would finish few of them
   global_batch: 32
   minibatch: 16
   update_epochs: 1

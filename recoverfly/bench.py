@@ -90,13 +90,14 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
         steps = tokens = 0
         for _ in range(epochs):
             t0 = time.perf_counter()
-            rollout = collector.collect(next_task, cfg.ppo.global_batch, cfg.ppo.gamma, cfg.ppo.lam)
+            rollout = collector.collect_epoch(next_task, cfg.ppo.global_batch, cfg.ppo.rollout, cfg.ppo.gamma,
+                                              cfg.ppo.lam)
             t1 = time.perf_counter()
-            ppo_update(policy, rollout, cfg, loop.step, gen, reference=reference)
+            metrics = ppo_update(policy, rollout, cfg, loop.step, gen, reference=reference)
             update_s += time.perf_counter() - t1
             roll_s += t1 - t0
             steps += len(rollout.transitions)
-            tokens += int(sum(int(t.mask.sum()) for t in rollout.transitions)) * cfg.ppo.update_epochs
+            tokens += int(sum(int(t.mask.sum()) for t in rollout.transitions)) * metrics["passes"]
     collector.close()
     total = roll_s + update_s
     result = {

@@ -11,7 +11,10 @@ from recoverfly.config.base import Section
 
 class PPOConfig(Section):
     rollout_epochs: int = Field(100, ge=1, description="rollout epochs per stage")
-    global_batch: int = Field(320, ge=1, description="transitions per rollout epoch")
+    global_batch: int = Field(320, ge=1, description="transitions per rollout epoch (episodes unit: at least)")
+    rollout: Literal["steps", "episodes"] = Field(
+        "steps", description="steps: each env slot takes global_batch/num_envs steps and running episodes "
+                             "go on in the next epoch; episodes: whole episodes until >= global_batch steps")
     minibatch: int = Field(8, ge=1)
     update_epochs: int = Field(1, ge=1)
     num_envs: int = Field(8, ge=1)
@@ -39,6 +42,9 @@ class PPOConfig(Section):
     def _batches(self) -> "PPOConfig":
         if self.minibatch > self.global_batch:
             raise ValueError("minibatch must not exceed global_batch")
+        if self.rollout == "steps" and self.global_batch % self.num_envs:
+            raise ValueError(f"with rollout=steps, global_batch ({self.global_batch}) must be a multiple of "
+                             f"num_envs ({self.num_envs})")
         return self
 
 

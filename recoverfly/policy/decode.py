@@ -123,9 +123,16 @@ def _sample(probs: torch.Tensor, generator: torch.Generator | Sequence[torch.Gen
     """One draw per row: from one shared generator, or from one generator per row (so that a
     row's draws do not depend on which other rows share its batch)."""
     if generator is None or isinstance(generator, torch.Generator):
-        return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
-    return torch.cat([torch.multinomial(p[None], 1, generator=g) for p, g in zip(probs, generator, strict=True)]
-                     ).squeeze(-1)
+        return _multinomial(probs, generator).squeeze(-1)
+    return torch.cat([_multinomial(p[None], g) for p, g in zip(probs, generator, strict=True)]).squeeze(-1)
+
+
+def _multinomial(probs: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """Draw on the generator's device (CPU generators drive GPU policies too: torch refuses a
+    generator of another device), so a seed gives the same draws on every device."""
+    if generator is None or generator.device == probs.device:
+        return torch.multinomial(probs, 1, generator=generator)
+    return torch.multinomial(probs.to(generator.device), 1, generator=generator).to(probs.device)
 
 
 @torch.no_grad()

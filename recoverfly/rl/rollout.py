@@ -1,9 +1,19 @@
 """Collect on-policy rollouts: the current policy samples with the grammar in the vectorised env.
 
-A rollout epoch plays *complete* episodes until at least `min_transitions` env steps are
-gathered: no episode is cut at an epoch boundary, so every episode's outcome feeds the failure
-pool and an interrupted run resumes exactly at an epoch boundary. Steps that end by the time
-limit configured as a truncation bootstrap from the value of the final observation.
+Two units of a rollout epoch (`ppo.rollout`):
+
+- ``steps`` (the paper's setting): every env slot takes `global_batch / num_envs` steps, so an
+  epoch holds exactly `global_batch` transitions. Episodes run on across epochs: at the cut the
+  last step of each running episode bootstraps from the value of the state it reached (a
+  rollout-cut truncation) and the episode continues, under the updated policy, in the next
+  epoch. A checkpoint keeps each running episode as its task and the actions taken so far;
+  resuming replays them in the (deterministic) sim and goes on exactly.
+- ``episodes``: complete episodes are played until at least `global_batch` steps are
+  gathered, and those in flight are finished; no episode is cut, so each epoch's outcomes are
+  complete (the small presets' setting, where 8-16 steps per slot would finish few episodes).
+
+Steps that end by the time limit configured as a truncation bootstrap from the value of the
+final observation; terminal steps do not bootstrap.
 """
 
 from __future__ import annotations
@@ -18,6 +28,7 @@ import torch
 from recoverfly.data.episodes import EpisodeRecord
 
 POLICY_KEYS = ("front_rgb", "down_rgb", "prompt")
+TaskDraw = Callable[[], "tuple[EpisodeRecord, bool] | None"]  # (task, is_replay) or None: no more tasks
 
 
 @dataclass
@@ -27,9 +38,11 @@ class Transition:
     mask: torch.Tensor  # [K] valid decision positions
     logprobs: torch.Tensor  # [K] behaviour log-probs
     value: float
+    task_id: str = ""
     reward: float = 0.0
     terminated: bool = False
     truncated: bool = False
+    cut: bool = False  # the rollout epoch ended after this step; the episode goes on
     next_value: float = 0.0
     event: str | None = None
     invalid: bool = False
@@ -55,13 +68,24 @@ class Rollout:
     invalid_actions: int = 0
 
 
+@dataclass
+class _Flight:
+    """A slot's running episode: enough to report its outcome and to restore it on resume."""
+
+    task: EpisodeRecord
+    replay: bool
+    actions: list = field(default_factory=list)
+    ret: float = 0.0
+    traj: list[Transition] = field(default_factory=list)  # this epoch's part of the episode
+
+
 def policy_obs(obs: dict) -> dict:
     """Only what the policy may see (no privileged pose); images kept as uint8."""
     return {k: obs[k] for k in POLICY_KEYS}
 
 
 class Collector:
-    """Plays episodes from `next_task()` with the policy; one per env slot at a time."""
+    """Plays episodes from a task source with the policy; one per env slot at a time."""
 
     def __init__(self, policy, venv_factory: Callable, num_envs: int, temperature: float, generator: torch.Generator):
         self.policy = policy
@@ -70,8 +94,11 @@ class Collector:
         self.generator = generator
         self._venv_factory = venv_factory
         self._venv = None
-        self._next_task: Callable[[], tuple[EpisodeRecord, bool] | None] = lambda: None
+        self._next_task: TaskDraw = lambda: None
         self._slot_task: dict[int, tuple[EpisodeRecord, bool] | None] = {}
+        self._obs: list[dict | None] = [None] * num_envs
+        self._flights: dict[int, _Flight] = {}
+        self._running = False  # episodes are in flight from an earlier `collect_steps`
         self.timings = {"env_s": 0.0, "policy_s": 0.0}  # cumulative wall time, for `bench train`
 
     def _source(self, slot: int) -> EpisodeRecord | None:
@@ -89,108 +116,187 @@ class Collector:
             self._venv.close()
             self._venv = None
 
-    @torch.no_grad()
-    def collect(self, next_task: Callable[[], tuple[EpisodeRecord, bool] | None], min_transitions: int,
-                gamma: float, lam: float) -> Rollout:
-        """Play episodes until >= min_transitions steps (then finish those in flight)."""
-        from recoverfly.policy.decode import act
-        from recoverfly.policy.inputs import build_inputs
-        from recoverfly.rl.gae import compute_gae
+    # -- the two rollout units ----------------------------------------------------------
+    def collect_epoch(self, next_task: TaskDraw, transitions: int, unit: str, gamma: float, lam: float) -> Rollout:
+        """One rollout epoch of `transitions` env steps in the given unit (`ppo.rollout`)."""
+        if unit == "steps":
+            if transitions % self.num_envs:
+                raise ValueError(f"{transitions} transitions do not split evenly over {self.num_envs} env slots")
+            return self.collect_steps(next_task, transitions // self.num_envs, gamma, lam)
+        return self.collect(next_task, transitions, gamma, lam)
 
-        steps = 0
+    def collect(self, next_task: TaskDraw, min_transitions: int, gamma: float, lam: float) -> Rollout:
+        """Play complete episodes until >= min_transitions steps (then finish those in flight)."""
+        if self._running:
+            raise RuntimeError("episodes from collect_steps are in flight: finish the stage in steps mode")
+        steps = {"n": 0}
 
         def gated() -> tuple[EpisodeRecord, bool] | None:
-            return next_task() if steps < min_transitions else None
+            return next_task() if steps["n"] < min_transitions else None
 
-        self._next_task = gated
+        self._start(gated)
+        return self._gather(lambda: any(o is not None for o in self._obs), steps, gamma, lam)
+
+    def collect_steps(self, next_task: TaskDraw, steps_per_slot: int, gamma: float, lam: float) -> Rollout:
+        """Step every slot `steps_per_slot` times (idle slots: none), cutting running episodes."""
+        if self._running:
+            self._next_task = next_task
+        else:
+            self._start(next_task)
+            self._running = True
+        steps = {"n": 0, "rounds": 0}
+
+        def more() -> bool:
+            return steps["rounds"] < steps_per_slot and any(o is not None for o in self._obs)
+
+        return self._gather(more, steps, gamma, lam)
+
+    # -- resume ---------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """The running episodes (task, replay flag, actions so far, return so far) by slot."""
+        return {"running": self._running,
+                "flights": {s: {"task_id": f.task.id, "replay": f.replay, "actions": list(f.actions), "ret": f.ret}
+                            for s, f in sorted(self._flights.items())}}
+
+    def load_state_dict(self, state: dict | None, tasks: dict[str, EpisodeRecord]) -> None:
+        """Restore the running episodes of `state_dict()` (re-played in the sim)."""
+        if not state or not state["running"]:
+            return
+        self._flights = {int(s): _Flight(tasks[f["task_id"]], f["replay"], list(f["actions"]), f["ret"])
+                         for s, f in state["flights"].items()}
+        self._slot_task = {s: (f.task, f.replay) for s, f in self._flights.items()}
+        self._obs = self.venv().restore({s: (f.task, f.actions) for s, f in self._flights.items()})
+        self._running = True
+
+    # -- the loop -------------------------------------------------------------------------
+    def _start(self, next_task: TaskDraw) -> None:
+        self._next_task = next_task
+        self._obs = self.venv().reset()
+        self._flights = {}
+        for slot, o in enumerate(self._obs):
+            if o is not None:
+                task, replay = self._slot_task[slot]
+                self._flights[slot] = _Flight(task, replay)
+
+    @torch.no_grad()
+    def _gather(self, more: Callable[[], bool], steps: dict, gamma: float, lam: float) -> Rollout:
+        from recoverfly.policy.decode import act
+        from recoverfly.policy.inputs import build_inputs
+
         venv = self.venv()
-        observations = venv.reset()
         rollout = Rollout()
-        open_traj: dict[int, list[Transition]] = {}
-        episodes: list[tuple[list[Transition], dict | None]] = []  # (trajectory, final obs if truncated)
+        segments: list[tuple[list[Transition], dict | None]] = []  # (trajectory part, bootstrap obs)
         was_training = self.policy.training
         self.policy.eval()
-        while any(o is not None for o in observations):
+        while more():
+            observations = self._obs
             slots = [i for i, o in enumerate(observations) if o is not None]
             obs_batch = [policy_obs(observations[i]) for i in slots]
             t0 = time.perf_counter()
             out = act(self.policy, build_inputs(self.policy, obs_batch), greedy=False,
                       temperature=self.temperature, generator=self.generator)
             actions: list[dict | None] = [None] * len(observations)
-            tasks = {s: self._slot_task[s] for s in slots}
             for j, slot in enumerate(slots):
                 actions[slot] = out.actions[j]
-                open_traj.setdefault(slot, []).append(
+                flight = self._flights[slot]
+                flight.traj.append(
                     Transition(obs=obs_batch[j], tokens=out.tokens[j].clone(), mask=out.mask[j].clone(),
-                               logprobs=out.logprobs[j].clone(), value=float(out.values[j]),
+                               logprobs=out.logprobs[j].clone(), value=float(out.values[j]), task_id=flight.task.id,
                                invalid=bool(out.actions[j]["invalid"]))
                 )
             t1 = time.perf_counter()
-            observations, rewards, terminated, truncated, infos = venv.step(actions)
+            self._obs, rewards, terminated, truncated, infos = venv.step(actions)
             self.timings["policy_s"] += t1 - t0
             self.timings["env_s"] += time.perf_counter() - t1
-            steps += len(slots)
+            steps["n"] += len(slots)
+            steps["rounds"] = steps.get("rounds", 0) + 1
             for slot in slots:
-                info, traj = infos[slot], open_traj[slot]
+                info, flight = infos[slot], self._flights[slot]
                 if info.get("restarted") and "episode" not in info:
-                    open_traj[slot] = []  # the worker died mid-episode: the partial episode is re-run
+                    # the worker died mid-episode: the episode is re-run from its start
+                    self._flights[slot] = _Flight(flight.task, flight.replay)
                     continue
-                tr = traj[-1]
+                tr = flight.traj[-1]
                 tr.reward = float(rewards[slot])
                 tr.event = (info.get("final_info") or info).get("event")
+                flight.actions.append(actions[slot])
+                flight.ret += tr.reward
                 rollout.invalid_actions += int(tr.invalid)
                 if "episode" not in info:
                     continue
                 tr.terminated, tr.truncated = bool(terminated[slot]), bool(truncated[slot])
-                task, replay = tasks[slot]
                 summary = info["episode"]
                 rollout.outcomes.append(EpisodeOutcome(
-                    task_id=task.id, scene=task.scene, replay=replay, success=bool(summary["success"]),
-                    termination=summary["termination"] or "timeout", steps=len(traj),
-                    ret=float(sum(t.reward for t in traj)),
+                    task_id=flight.task.id, scene=flight.task.scene, replay=flight.replay,
+                    success=bool(summary["success"]), termination=summary["termination"] or "timeout",
+                    steps=len(flight.actions), ret=flight.ret,
                 ))
                 final_obs = policy_obs(info["final_observation"]) if tr.truncated and not tr.terminated else None
-                episodes.append((traj, final_obs))
-                open_traj[slot] = []
-        self._bootstrap(episodes)
-        for traj, _ in episodes:
+                segments.append((flight.traj, final_obs))
+                del self._flights[slot]
+                if self._obs[slot] is not None:  # auto-reset into the slot's next task
+                    task, replay = self._slot_task[slot]
+                    self._flights[slot] = _Flight(task, replay)
+        for slot, flight in sorted(self._flights.items()):  # the epoch cuts the running episodes
+            if flight.traj:
+                flight.traj[-1].cut = True
+                segments.append((flight.traj, policy_obs(self._obs[slot])))
+                flight.traj = []
+        if not self._flights:
+            self._running = False
+        self._bootstrap(segments)
+        for traj, _ in segments:
             rollout.transitions.extend(traj)
         if rollout.transitions:
-            rollout.advantages, rollout.returns = self._advantages(episodes, gamma, lam, compute_gae)
+            rollout.advantages, rollout.returns = self._advantages(segments, gamma, lam)
         self.policy.train(was_training)
         return rollout
 
-    def _bootstrap(self, episodes: list[tuple[list[Transition], dict | None]]) -> None:
-        """next_value: V of the next step inside an episode, V(final obs) on truncation, 0 on termination."""
+    def _bootstrap(self, segments: list[tuple[list[Transition], dict | None]]) -> None:
+        """next_value: V of the next step inside a segment; V(the state reached) where the time
+        limit truncated the episode or the epoch cut it; 0 on termination."""
         from recoverfly.policy.decode import act
         from recoverfly.policy.inputs import build_inputs
 
-        finals = [(traj, obs) for traj, obs in episodes if obs is not None]
+        finals = [(traj, obs) for traj, obs in segments if obs is not None]
         if finals:
             out = act(self.policy, build_inputs(self.policy, [obs for _, obs in finals]), greedy=True,
                       temperature=self.temperature, generator=None)
             for (traj, _), v in zip(finals, out.values.tolist()):
                 traj[-1].next_value = float(v)
-        for traj, _ in episodes:
+        for traj, _ in segments:
             for a, b in zip(traj[:-1], traj[1:]):
                 a.next_value = b.value
 
     @staticmethod
-    def _advantages(episodes, gamma: float, lam: float, compute_gae) -> tuple[torch.Tensor, torch.Tensor]:
+    def _advantages(segments, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+        from recoverfly.rl.gae import compute_gae
+
         advs, rets = [], []
-        for traj, _ in episodes:
+        for traj, _ in segments:
             f = lambda attr, dtype=torch.float64: torch.tensor([getattr(t, attr) for t in traj], dtype=dtype)
+            cut_or_truncated = torch.tensor([t.truncated or t.cut for t in traj], dtype=torch.bool)
             a, r = compute_gae(f("reward"), f("value"), f("next_value"), f("terminated", torch.bool),
-                               f("truncated", torch.bool), gamma, lam)
+                               cut_or_truncated, gamma, lam)
             advs.append(a)
             rets.append(r)
         return torch.cat(advs).float(), torch.cat(rets).float()
 
 
 def event_counts(outcomes: list[EpisodeOutcome]) -> dict[str, int]:
+    """How the epoch's finished episodes ended."""
     counts: dict[str, int] = {}
     for o in outcomes:
         counts[o.termination] = counts.get(o.termination, 0) + 1
+    return dict(sorted(counts.items()))
+
+
+def step_event_counts(transitions: list[Transition]) -> dict[str, int]:
+    """Every event raised on a step of the epoch, including those that did not end the episode."""
+    counts: dict[str, int] = {}
+    for t in transitions:
+        if t.event:
+            counts[t.event] = counts.get(t.event, 0) + 1
     return dict(sorted(counts.items()))
 
 

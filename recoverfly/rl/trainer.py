@@ -24,7 +24,7 @@ from recoverfly.progress import Bars
 from recoverfly.rl.distributed import init_distributed
 from recoverfly.io import write_json
 from recoverfly.rl.loop import LOG_FILE, STATE_FILE, TrainLoop, configure_torch, seed_everything, state_meta
-from recoverfly.rl.rollout import Collector, event_counts, mean_or_zero
+from recoverfly.rl.rollout import Collector, event_counts, mean_or_zero, step_event_counts
 
 POLICY_DIR = "policy"
 META_FILE = "train_meta.json"
@@ -83,13 +83,22 @@ def finish_meta(out: Path, meta: dict) -> None:
 
 
 class TaskSource:
-    """Fresh tasks from the scene sampler, replays from the failure pool, mixed at ratio eta."""
+    """Fresh tasks from the scene sampler, replays from the failure pool, mixed at ratio eta.
+
+    Under torchrun the scene sampler is one stream for all ranks: every rank runs the same
+    sampler with the same seed (`sampler_rng`) and rank r takes selections r, r + W, r + 2W, ...
+    so no two ranks play the same selection and a cycle's counts hold over the ranks together.
+    `rng` (per rank) draws the replays; on a single rank the two are one generator.
+    """
 
     def __init__(self, cfg: RecoverflyConfig, episodes: dict, sampler, pool, rng: np.random.Generator,
-                 fresh_cap: int | None = None) -> None:
+                 fresh_cap: int | None = None, rank: int = 0, world_size: int = 1,
+                 sampler_rng: np.random.Generator | None = None) -> None:
         from recoverfly.rl.replay import EpisodeMixer
 
         self.episodes, self.sampler, self.pool, self.rng = episodes, sampler, pool, rng
+        self.sampler_rng = rng if sampler_rng is None else sampler_rng
+        self.rank, self.world_size = rank, world_size
         self.mixer = EpisodeMixer(cfg.replay.eta if cfg.replay.enabled else 0.0)
         self.fresh_cap = fresh_cap
         self.fresh = 0
@@ -101,7 +110,8 @@ class TaskSource:
 
     def next_fresh(self):
         self.fresh += 1
-        return self.episodes[self.sampler.next(self.rng)], False
+        dealt = [self.sampler.next(self.sampler_rng) for _ in range(self.world_size)]
+        return self.episodes[dealt[self.rank]], False
 
     def __call__(self):
         if self.exhausted:
@@ -113,12 +123,15 @@ class TaskSource:
 
     def state_dict(self) -> dict:
         return {"sampler": self.sampler.state_dict(), "mixer": self.mixer.state_dict(),
-                "rng": self.rng.bit_generator.state, "fresh": self.fresh, "replays": self.replays}
+                "rng": self.rng.bit_generator.state, "sampler_rng": self.sampler_rng.bit_generator.state,
+                "fresh": self.fresh, "replays": self.replays}
 
     def load_state_dict(self, state: dict) -> None:
         self.sampler.load_state_dict(state["sampler"])
         self.mixer.load_state_dict(state["mixer"])
         self.rng.bit_generator.state = state["rng"]
+        if self.sampler_rng is not self.rng:
+            self.sampler_rng.bit_generator.state = state["sampler_rng"]
         self.fresh, self.replays = state["fresh"], state["replays"]
 
 
@@ -208,33 +221,46 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     carried = [d / POOL_FILE for d in (start, start.parent) if (d / POOL_FILE).is_file()]
     if stage == 2 and carried:
         pool = FailurePool.load(carried[0], max_attempts=cfg.replay.max_attempts)
-    source = TaskSource(cfg, episodes, make_sampler_for(cfg, sampler_name, train_eps), pool, np.random.default_rng(seed),
-                        fresh_cap=_fresh_cap(cfg, len(train_eps), dist.world_size))
+    rng = np.random.default_rng(seed)
+    source = TaskSource(cfg, episodes, make_sampler_for(cfg, sampler_name, train_eps), pool, rng,
+                        fresh_cap=_fresh_cap(cfg, len(train_eps), dist.world_size), rank=dist.rank,
+                        world_size=dist.world_size, sampler_rng=np.random.default_rng(base_seed) if dist.enabled else rng)
     torch_gen = torch.Generator().manual_seed(seed)
     factory = venv_factory or (lambda num_envs, episode_source: VectorEnv(
         cfg, num_envs=num_envs, num_workers=cfg.run.num_workers, episode_source=episode_source))
     collector = Collector(policy, factory, cfg.ppo.num_envs, cfg.ppo.temperature, torch_gen)
 
+    rank_batch = max(1, cfg.ppo.global_batch // dist.world_size)
+    if cfg.ppo.rollout == "steps" and rank_batch % cfg.ppo.num_envs:
+        raise UserError(f"ppo.global_batch {cfg.ppo.global_batch} over {dist.world_size} ranks gives {rank_batch} "
+                        f"transitions per rank, not a multiple of ppo.num_envs {cfg.ppo.num_envs} (rollout=steps)")
     start_epoch = 0
     extra = loop.resume_or_start(resume, meta, f"stage-{stage} run")
     if extra is not None:
-        start_epoch = extra["epoch"]
+        if len(extra["ranks"]) != dist.world_size:
+            raise UserError(f"{out}: the interrupted stage-{stage} run used {len(extra['ranks'])} ranks; "
+                            f"resume it with the same number (now {dist.world_size})")
+        # a run that used its budget was complete but for the final save: nothing left to play
+        start_epoch = cfg.ppo.rollout_epochs if extra.get("finished") else extra["epoch"]
         mine = extra["ranks"][dist.rank]  # each rank continues its own streams
         source.load_state_dict(mine["source"])
         pool = FailurePool.from_json(extra["pool"], max_attempts=cfg.replay.max_attempts)
         source.pool = pool
         torch_gen.set_state(mine["torch_gen"])
+        collector.load_state_dict(mine.get("collector"), episodes)
     elif stage == 1 and cfg.replay.enabled and cfg.replay.seed_episodes > 0:
         _seed_pool(cfg, collector, source, pool, dist)
 
-    rank_batch = max(1, cfg.ppo.global_batch // dist.world_size)
     with Bars(progress and dist.is_main) as bars:
         bar = bars.add(f"stage {stage}", cfg.ppo.rollout_epochs, start_epoch)
         for epoch in range(start_epoch, cfg.ppo.rollout_epochs):
             t0 = time.perf_counter()
-            rollout = collector.collect(source, rank_batch, cfg.ppo.gamma, cfg.ppo.lam)
+            rollout = collector.collect_epoch(source, rank_batch, cfg.ppo.rollout, cfg.ppo.gamma, cfg.ppo.lam)
             t_roll = time.perf_counter() - t0
+            if min(dist.gather(len(rollout.transitions))) == 0:  # a rank had no task left to play
+                break
             outcomes = [o for part in dist.gather(rollout.outcomes) for o in part]
+            step_events = _sum_counts(dist.gather(step_event_counts(rollout.transitions)))
             update_pool(pool, outcomes)
             _even_out(rollout, dist)
             metrics = ppo_update(policy, rollout, cfg, loop.step, torch_gen, reference, global_batch=rank_batch)
@@ -246,7 +272,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
                 "success_rate": mean_or_zero(o.success for o in outcomes),
                 "replay_success_rate": mean_or_zero(o.success for o in outcomes if o.replay),
                 "replay_share": mean_or_zero(o.replay for o in outcomes),
-                "events": event_counts(outcomes), "invalid_actions": rollout.invalid_actions,
+                "events": event_counts(outcomes), "step_events": step_events, "invalid_actions": rollout.invalid_actions,
                 "replay": pool.counts(), "scene_mix": _scene_mix(outcomes),
                 "fresh_tasks": source.fresh, "replayed_tasks": source.replays,
                 "budget_share": (source.fresh + source.replays) * dist.world_size / max(1, len(train_eps)),
@@ -254,22 +280,43 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
                 **metrics, **lrs,
             }
             loop.log(record)
-            ranks = dist.gather({"source": source.state_dict(), "torch_gen": torch_gen.get_state()})
-            loop.save_state({"epoch": epoch + 1, "meta": meta, "pool": pool.to_json(), "ranks": ranks})
+            finished = all(dist.gather(source.exhausted))  # the fresh-task budget of this stage is used
+            ranks = dist.gather({"source": source.state_dict(), "torch_gen": torch_gen.get_state(),
+                                 "collector": collector.state_dict()})
+            loop.save_state({"epoch": epoch + 1, "meta": meta, "pool": pool.to_json(), "ranks": ranks,
+                             "finished": finished})
             bars.advance(bar, info=f"SR {100 * record['success_rate']:.0f}%  return {record['mean_return']:+.2f}  "
                                    f"kl_ref {record['kl_ref']:.4f}  pool {record['replay']}")
             if stop_after is not None and epoch + 1 >= stop_after and epoch + 1 < cfg.ppo.rollout_epochs:
                 collector.close()
                 return out
-            if all(dist.gather(source.exhausted)):  # the fresh-task budget of this stage is used
+            if finished:
                 break
     collector.close()
+    _check_ranks_agree(dist, policy, pool)
     if dist.is_main:
         pool.save(out / POOL_FILE)
         save_policy(merge_lora(policy), out / POLICY_DIR, extra={"stage": stage, "init": str(start)})
         finish_meta(out, meta)
     dist.barrier()
     return out
+
+
+def _check_ranks_agree(dist, policy, pool) -> None:
+    """Under torchrun every rank must end with the same weights and the same failure pool."""
+    import hashlib
+    import json
+
+    if not dist.enabled:
+        return
+    digest = hashlib.sha256()
+    for name, p in sorted(policy.named_parameters()):
+        digest.update(name.encode())
+        digest.update(p.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+    mine = (digest.hexdigest(), json.dumps(pool.to_json(), sort_keys=True))
+    every = dist.gather(mine)
+    if any(other != every[0] for other in every):
+        raise RuntimeError("torchrun ranks disagree on the weights or the failure pool at the end of the stage")
 
 
 def _seed_pool(cfg: RecoverflyConfig, collector: Collector, source: TaskSource, pool, dist) -> None:
@@ -306,6 +353,14 @@ def _even_out(rollout, dist) -> None:
     n = min(dist.gather(len(rollout.transitions)))
     rollout.transitions = rollout.transitions[:n]
     rollout.advantages, rollout.returns = rollout.advantages[:n], rollout.returns[:n]
+
+
+def _sum_counts(parts: list[dict[str, int]]) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for part in parts:
+        for key, n in part.items():
+            total[key] = total.get(key, 0) + n
+    return dict(sorted(total.items()))
 
 
 def _scene_mix(outcomes) -> dict[str, int]:

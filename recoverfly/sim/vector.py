@@ -41,6 +41,8 @@ def _serve(envs: dict, cmd: str, payload: dict) -> dict:
         return {s: envs[s].reset(options={"episode": ep}) for s, ep in payload.items()}
     if cmd == "step":
         return {s: envs[s].step(a) for s, a in payload.items()}
+    if cmd == "replay":  # reset, then re-apply the actions taken so far: the episode's state again
+        return {s: _replay(envs[s], ep, actions) for s, (ep, actions) in payload.items()}
     if cmd == "spin":  # busy-wait, no env: the benchmark's lockstep round trip at a fixed cost
         for s, seconds in payload.items():
             end = time.perf_counter() + seconds
@@ -48,6 +50,15 @@ def _serve(envs: dict, cmd: str, payload: dict) -> dict:
                 pass
         return {s: None for s in payload}
     raise ValueError(f"unknown worker command {cmd!r}")
+
+
+def _replay(env, episode: EpisodeRecord, actions: list) -> tuple[dict, dict]:
+    obs, info = env.reset(options={"episode": episode})
+    for a in actions:
+        obs, _, terminated, truncated, info = env.step(a)
+        if terminated or truncated:
+            raise ValueError(f"replaying episode {episode.id}: it ended after {len(actions)} actions or fewer")
+    return obs, info
 
 
 def _make_envs(cfg, slots, scene_lookup, object_builder) -> dict:
@@ -304,6 +315,22 @@ class VectorEnv:
         self.episodes = [self.episode_source(i) for i in range(self.num_envs)]
         results, _ = self._run("reset", {i: ep for i, ep in enumerate(self.episodes) if ep is not None})
         return [results[i][0] if i in results else None for i in range(self.num_envs)]
+
+    def restore(self, flights: dict[int, tuple[EpisodeRecord, list]]) -> list[dict | None]:
+        """Put each given slot back into its episode after the actions taken so far (the sim is
+        deterministic, so re-applying them reproduces the state); the other slots idle. Returns
+        the slots' current observations, as `reset` does. A worker that dies while replaying is
+        restarted and the replay sent again."""
+        self.episodes = [flights[i][0] if i in flights else None for i in range(self.num_envs)]
+        obs: dict[int, Any] = {}
+        todo = dict(flights)
+        for _ in range(self.max_restarts + 1):
+            results, restarted = self._run("replay", todo)
+            obs.update({i: r[0] for i, r in results.items() if i not in restarted})
+            todo = {i: todo[i] for i in restarted if i in todo}
+            if not todo:
+                return [obs.get(i) for i in range(self.num_envs)]
+        raise WorkerCrashed(f"env workers kept dying while replaying slots {sorted(todo)}")
 
     def step(self, actions: list[Any]):
         """Step every active slot; returns (obs, rewards, terminated, truncated, infos).

@@ -93,16 +93,26 @@ def test_missing_init_names_the_command(tiny_run, tmp_path):
 
 
 @pytest.mark.slow
-def test_torchrun_two_processes(tiny_run, tmp_path):
+@pytest.mark.parametrize("unit", ["episodes", "steps"])
+def test_torchrun_two_processes(tiny_run, tmp_path, unit):
+    """2 ranks: both ranks' episodes are gathered; the trainer itself checks at the end that the
+    ranks hold the same weights and failure pool (it fails the run otherwise)."""
     overrides, _ = tiny_run
-    sets = [a for o in [*overrides, "ppo.rollout_epochs=1", "run.threads=1"] for a in ("--set", o)]
+    extra = ["ppo.rollout_epochs=1", "run.threads=1"]
+    if unit == "steps":  # 2 env slots per rank, 2 steps each
+        extra += ["ppo.rollout=steps", "ppo.global_batch=8", "ppo.minibatch=4", "ppo.rollout_epochs=2"]
+    sets = [a for o in [*overrides, *extra] for a in ("--set", o)]
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
            "-m", "recoverfly.cli", "train", "--stage", "1", "-c", "tiny", *sets, "--out", str(tmp_path / "ddp")]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    (rec,) = log_lines(tmp_path / "ddp")
-    assert rec["episodes"] >= 2 * 2  # both ranks' episodes were gathered
+    lines = log_lines(tmp_path / "ddp")
+    if unit == "steps":
+        assert [r["env_steps"] for r in lines] == [8, 8]  # global_batch over both ranks
+    else:
+        (rec,) = lines
+        assert rec["episodes"] >= 2 * 2  # both ranks' episodes were gathered
     assert (tmp_path / "ddp" / "policy").is_dir()
 
 

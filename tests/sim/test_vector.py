@@ -206,3 +206,25 @@ def test_a_worker_dying_in_its_auto_reset_reruns_its_episodes_and_spares_the_oth
         assert obs[0]["pose"].tolist() == [0.0, 0.0, 10.0, 0.0] and infos[0]["reset_info"]["step"] == 0
         assert "restarted" not in infos[2] and "restarted" not in infos[3]
         assert infos[2]["reset_info"]["step"] == 0 and infos[3]["step"] == 1
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_restore_replays_the_actions_into_the_same_state(workers):
+    """`restore` (resume of a rollout cut mid-episode) gives the observation that stepping
+    the same actions gave, pose and images alike; slots not named idle."""
+    moves = [act(2.0, 0.5, 0.2), act(1.0, -0.5, -0.1), act(3.0, 0.0, 0.3)]
+    with VectorEnv(CFG, 2, workers, queues([[EP_B], [EP_C]]), fixture_scene, fixture_object) as vec:
+        vec.reset()
+        for m in moves:
+            obs, *_ = vec.step([m, act(0.5)])
+        stepped = obs[0]
+    with VectorEnv(CFG, 2, workers, queues([[], []]), fixture_scene, fixture_object) as vec:
+        restored = vec.restore({0: (EP_B, moves)})
+        assert restored[1] is None and vec.episodes == [EP_B, None]
+        np.testing.assert_array_equal(restored[0]["pose"], stepped["pose"])
+        for key in IMAGES:
+            np.testing.assert_array_equal(restored[0][key], stepped[key])
+        obs, _, te, tr, _ = vec.step([act(1.0), None])  # and the episode goes on from there
+        assert obs[0]["pose"][0] > stepped["pose"][0]
+        with pytest.raises(Exception, match="ended"):  # a replay that would end the episode is refused
+            vec.restore({0: (EP_A, [act(land=1)])})

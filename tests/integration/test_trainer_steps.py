@@ -1,0 +1,114 @@
+"""RL stages with `ppo.rollout=steps`: exact epoch sizes, rollout-cut bootstraps, episodes that
+run on across epochs, and resume mid-episode; plus resume of a stage its budget ended."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from recoverfly.config import load_config
+from recoverfly.rl.trainer import train_stage
+
+TIMING_KEYS = {"rollout_s", "update_s"}
+STEPS = ["ppo.rollout=steps", "ppo.num_envs=2", "ppo.global_batch=8", "ppo.minibatch=4", "ppo.fresh_fraction=null"]
+
+
+def log_lines(stage_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (stage_dir / "log.jsonl").read_text().splitlines()]
+
+
+def strip(lines):
+    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in lines]
+
+
+def cfg_with(tiny_run, *extra):
+    overrides, _ = tiny_run
+    return load_config("tiny", [*overrides, *extra])
+
+
+def _weights(stage_dir: Path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    out = {}
+    for f in sorted((stage_dir / "policy").glob("*.safetensors")):
+        out.update({f"{f.name}:{k}": v for k, v in load_file(f).items()})
+    return out
+
+
+def _assert_same_run(a: Path, b: Path) -> None:
+    assert strip(log_lines(a)) == strip(log_lines(b))
+    wa, wb = _weights(a), _weights(b)
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert json.loads((a / "replay_pool.json").read_text()) == json.loads((b / "replay_pool.json").read_text())
+
+
+def test_collector_cuts_epochs_exactly_and_episodes_run_on(tiny_run):
+    """4 steps per slot per epoch: each epoch holds exactly 8 transitions; a cut episode's last
+    step bootstraps from V(the state it reached), and the next epoch starts from that state."""
+    from recoverfly.data.prepare import load_dataset
+    from recoverfly.policy.checkpoint import load_policy
+    from recoverfly.policy.decode import act
+    from recoverfly.policy.inputs import build_inputs
+    from recoverfly.rl.rollout import Collector
+    from recoverfly.sim.vector import VectorEnv
+
+    cfg = cfg_with(tiny_run, *STEPS)
+    train = load_dataset(cfg).split("train")
+    tasks = iter(train * 10)
+    policy = load_policy(cfg.run_dir / "init" / "policy", cfg)
+    factory = lambda num_envs, episode_source: VectorEnv(cfg, num_envs=num_envs, episode_source=episode_source)
+    collector = Collector(policy, factory, 2, 0.6, torch.Generator().manual_seed(0))
+    draw = lambda: (next(tasks), False)
+    try:
+        first = collector.collect_epoch(draw, 8, "steps", 0.995, 0.97)
+        assert len(first.transitions) == 8 and first.advantages.shape == (8,)
+        cut = [t for t in first.transitions if t.cut]
+        # one cut per running episode that took a step (a slot may have just reset into its next)
+        running = {s: f for s, f in collector.state_dict()["flights"].items() if f["actions"]}
+        assert len(cut) == len(running) > 0
+        for t in first.transitions:
+            assert t.task_id and not (t.cut and (t.terminated or t.truncated))
+        obs_next = [collector._obs[s] for s in sorted(running)]
+        from recoverfly.rl.rollout import policy_obs
+
+        values = act(policy, build_inputs(policy, [policy_obs(o) for o in obs_next]), greedy=True).values
+        assert [t.next_value for t in cut] == pytest.approx(values.tolist(), abs=1e-6)
+        second = collector.collect_epoch(draw, 8, "steps", 0.995, 0.97)
+        assert len(second.transitions) == 8
+        for slot, cut_tr in zip(sorted(running), cut):  # the episode went on from the state reached
+            cont = next(t for t in second.transitions if t.task_id == running[slot]["task_id"])
+            np.testing.assert_array_equal(cont.obs["front_rgb"], policy_obs(obs_next[sorted(running).index(slot)])["front_rgb"])
+        outcomes = first.outcomes + second.outcomes
+        assert all(o.steps >= 1 for o in outcomes)
+    finally:
+        collector.close()
+
+
+def test_steps_resume_mid_episode_equals_uninterrupted_run(tiny_run, tmp_path):
+    cfg = cfg_with(tiny_run, *STEPS, "ppo.rollout_epochs=3", "ppo.policy_lr=0.01", "run.num_workers=1")
+    full = train_stage(cfg, 1, out=tmp_path / "full", progress=False)
+    lines = log_lines(full)
+    assert [r["env_steps"] for r in lines] == [8, 8, 8]  # exactly global_batch per epoch
+    cut = train_stage(cfg, 1, out=tmp_path / "cut", progress=False, stop_after=1)
+    state = torch.load(cut / "train_state.pt", weights_only=False)
+    running = state["extra"]["ranks"][0]["collector"]
+    assert running["running"] and running["flights"]  # the cut fell inside episodes
+    train_stage(cfg, 1, out=cut, progress=False, resume=True)
+    _assert_same_run(full, cut)
+
+
+def test_resume_after_the_budget_ended_the_stage(tiny_run, tmp_path):
+    """A kill after the last epoch's checkpoint but before the final save: --resume finishes."""
+    cfg = cfg_with(tiny_run, "ppo.fresh_fraction=0.05", "ppo.rollout_epochs=5", "replay.enabled=false")
+    full = train_stage(cfg, 1, out=tmp_path / "full", progress=False)
+    n = len(log_lines(full))
+    assert n < 5  # the budget ended the stage
+    cut = train_stage(cfg, 1, out=tmp_path / "cut", progress=False, stop_after=n)
+    assert not (cut / "policy").exists()
+    assert torch.load(cut / "train_state.pt", weights_only=False)["extra"]["finished"]
+    train_stage(cfg, 1, out=cut, progress=False, resume=True)
+    _assert_same_run(full, cut)
