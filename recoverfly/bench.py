@@ -70,7 +70,8 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
 
         episodes, scene_lookup, object_builder = city_episodes(16), fixture_scene, fixture_object
     policy = build_initial_policy(cfg, episodes)
-    enable_lora(policy, cfg.policy.lora)
+    if cfg.ppo.finetune == "lora":
+        enable_lora(policy, cfg.policy.lora)
     queue = iter(range(10**9))
 
     def next_task():
@@ -82,10 +83,12 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     reference = reference_fn(policy, cfg)
     gen = torch.Generator().manual_seed(0)
     collector = Collector(policy, factory, cfg.ppo.num_envs, cfg.ppo.temperature, gen)
-    params = [p for p in policy.parameters() if p.requires_grad]
+    value = list(policy.value_head.parameters())
+    value_ids = {id(p) for p in value}
+    params = [p for p in policy.parameters() if p.requires_grad and id(p) not in value_ids]
     with tempfile.TemporaryDirectory() as tmp:
-        loop = TrainLoop(policy, Path(tmp), {"policy": params, "value": []}, {"policy": cfg.ppo.policy_lr}, 0.0,
-                         cfg.ppo.grad_clip, 0, epochs, 1.0)
+        loop = TrainLoop(policy, Path(tmp), {"policy": params, "value": value},
+                         {"policy": cfg.ppo.policy_lr, "value": cfg.ppo.value_lr}, 0.0, cfg.ppo.grad_clip, 0, epochs, 1.0)
         roll_s = update_s = 0.0
         steps = tokens = 0
         for _ in range(epochs):

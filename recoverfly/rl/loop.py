@@ -54,7 +54,10 @@ class TrainLoop:
         self.optimizer = build_optimizer(groups, lrs.get("policy", 0.0), lrs.get("value", 0.0), weight_decay)
         self.scheduler = build_scheduler(self.optimizer, total_steps, warmup, decay)
         self.log_lines = 0
-        self._tb = _tensorboard_writer(self.out_dir) if tensorboard and self.dist.is_main else None
+        # TensorBoard: the package is checked now (one clear error before any work); the writer
+        # opens at the first record, once resume or restart has fixed the step it starts from.
+        self._tb_class = _summary_writer_class() if tensorboard and self.dist.is_main else None
+        self._tb = None
 
     # -- one optimiser step -------------------------------------------------------------
     def step(self, loss: torch.Tensor) -> float:
@@ -89,15 +92,15 @@ class TrainLoop:
         with (self.out_dir / LOG_FILE).open("a") as fh:
             fh.write(json.dumps(record, sort_keys=True) + "\n")
         self.log_lines += 1
-        if self._tb is not None:
-            step = self.log_lines
-            for key, value in record.items():
-                if isinstance(value, (int, float)) and not isinstance(value, bool):
-                    self._tb.add_scalar(key, value, step)
-                elif isinstance(value, dict):
-                    for sub, v in value.items():
-                        if isinstance(v, (int, float)):
-                            self._tb.add_scalar(f"{key}/{sub}", v, step)
+        if self._tb_class is not None:
+            step = self.log_lines  # the record's line number in log.jsonl
+            if self._tb is None:
+                # purge_step: events an earlier run wrote here from this step on (an interrupted
+                # run past its checkpoint, or a run restarted afresh) are hidden, so every step
+                # shows the values of the run that log.jsonl holds, once.
+                self._tb = self._tb_class(log_dir=str(self.out_dir / "tensorboard"), purge_step=step)
+            for tag, value in _scalars(record):
+                self._tb.add_scalar(tag, value, step)
             self._tb.flush()
 
     def truncate_log(self, lines: int = 0) -> None:
@@ -125,6 +128,7 @@ class TrainLoop:
             "python_rng": random.getstate(),
             "numpy_rng": np.random.get_state(),
             "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
             "log_lines": self.log_lines,
             "extra": extra,
         }
@@ -170,6 +174,8 @@ class TrainLoop:
         random.setstate(state["python_rng"])
         np.random.set_state(state["numpy_rng"])
         torch.set_rng_state(state["torch_rng"])
+        if state.get("cuda_rng") and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
         self.truncate_log(state["log_lines"])
         return state["extra"]
 
@@ -185,11 +191,26 @@ def state_meta(out_dir: Path) -> dict | None:
         return {"unreadable": True}
 
 
-def _tensorboard_writer(out_dir: Path):
+def _summary_writer_class():
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:
         raise UserError("run.tensorboard=true needs the tensorboard package: pip install tensorboard") from None
-    return SummaryWriter(log_dir=str(Path(out_dir) / "tensorboard"))
+    return SummaryWriter
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _scalars(record: dict):
+    """(tag, value) of a log record's numbers; a dict of numbers gives `key/sub` tags."""
+    for key, value in record.items():
+        if _is_number(value):
+            yield key, value
+        elif isinstance(value, dict):
+            for sub, v in value.items():
+                if _is_number(v):
+                    yield f"{key}/{sub}", v
 
 

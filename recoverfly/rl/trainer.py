@@ -234,65 +234,65 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     if cfg.ppo.rollout == "steps" and rank_batch % cfg.ppo.num_envs:
         raise UserError(f"ppo.global_batch {cfg.ppo.global_batch} over {dist.world_size} ranks gives {rank_batch} "
                         f"transitions per rank, not a multiple of ppo.num_envs {cfg.ppo.num_envs} (rollout=steps)")
-    start_epoch = 0
-    extra = loop.resume_or_start(resume, meta, f"stage-{stage} run")
-    if extra is not None:
-        if len(extra["ranks"]) != dist.world_size:
-            raise UserError(f"{out}: the interrupted stage-{stage} run used {len(extra['ranks'])} ranks; "
-                            f"resume it with the same number (now {dist.world_size})")
-        # a run that used its budget was complete but for the final save: nothing left to play
-        start_epoch = cfg.ppo.rollout_epochs if extra.get("finished") else extra["epoch"]
-        mine = extra["ranks"][dist.rank]  # each rank continues its own streams
-        source.load_state_dict(mine["source"])
-        pool = FailurePool.from_json(extra["pool"], max_attempts=cfg.replay.max_attempts)
-        source.pool = pool
-        torch_gen.set_state(mine["torch_gen"])
-        collector.load_state_dict(mine.get("collector"), episodes)
-    elif stage == 1 and cfg.replay.enabled and cfg.replay.seed_episodes > 0:
-        _seed_pool(cfg, collector, source, pool, dist)
-
-    with Bars(progress and dist.is_main) as bars:
-        bar = bars.add(f"stage {stage}", cfg.ppo.rollout_epochs, start_epoch)
-        for epoch in range(start_epoch, cfg.ppo.rollout_epochs):
-            t0 = time.perf_counter()
-            rollout = collector.collect_epoch(source, rank_batch, cfg.ppo.rollout, cfg.ppo.gamma, cfg.ppo.lam)
-            t_roll = time.perf_counter() - t0
-            if min(dist.gather(len(rollout.transitions))) == 0:  # a rank had no task left to play
-                break
-            outcomes = [o for part in dist.gather(rollout.outcomes) for o in part]
-            step_events = _sum_counts(dist.gather(step_event_counts(rollout.transitions)))
-            update_pool(pool, outcomes)
-            _even_out(rollout, dist)
-            metrics = ppo_update(policy, rollout, cfg, loop.step, torch_gen, reference, global_batch=rank_batch)
-            lrs = loop.lrs()
-            loop.schedule_step()
-            record = {
-                "update": epoch + 1, "stage": stage, "env_steps": len(rollout.transitions) * dist.world_size,
-                "episodes": len(outcomes), "mean_return": mean_or_zero(o.ret for o in outcomes),
-                "success_rate": mean_or_zero(o.success for o in outcomes),
-                "replay_success_rate": mean_or_zero(o.success for o in outcomes if o.replay),
-                "replay_share": mean_or_zero(o.replay for o in outcomes),
-                "events": event_counts(outcomes), "step_events": step_events, "invalid_actions": rollout.invalid_actions,
-                "replay": pool.counts(), "scene_mix": _scene_mix(outcomes),
-                "fresh_tasks": source.fresh, "replayed_tasks": source.replays,
-                "budget_share": (source.fresh + source.replays) * dist.world_size / max(1, len(train_eps)),
-                "rollout_s": round(t_roll, 3), "update_s": round(time.perf_counter() - t0 - t_roll, 3),
-                **metrics, **lrs,
-            }
-            loop.log(record)
-            finished = all(dist.gather(source.exhausted))  # the fresh-task budget of this stage is used
-            ranks = dist.gather({"source": source.state_dict(), "torch_gen": torch_gen.get_state(),
-                                 "collector": collector.state_dict()})
-            loop.save_state({"epoch": epoch + 1, "meta": meta, "pool": pool.to_json(), "ranks": ranks,
-                             "finished": finished})
-            bars.advance(bar, info=f"SR {100 * record['success_rate']:.0f}%  return {record['mean_return']:+.2f}  "
-                                   f"kl_ref {record['kl_ref']:.4f}  pool {record['replay']}")
-            if stop_after is not None and epoch + 1 >= stop_after and epoch + 1 < cfg.ppo.rollout_epochs:
-                collector.close()
-                return out
-            if finished:
-                break
-    collector.close()
+    try:  # the envs (and their worker processes) close however the stage ends
+        start_epoch = 0
+        extra = loop.resume_or_start(resume, meta, f"stage-{stage} run")
+        if extra is not None:
+            if len(extra["ranks"]) != dist.world_size:
+                raise UserError(f"{out}: the interrupted stage-{stage} run used {len(extra['ranks'])} ranks; "
+                                f"resume it with the same number (now {dist.world_size})")
+            # a run that used its budget was complete but for the final save: nothing left to play
+            start_epoch = cfg.ppo.rollout_epochs if extra.get("finished") else extra["epoch"]
+            mine = extra["ranks"][dist.rank]  # each rank continues its own streams
+            source.load_state_dict(mine["source"])
+            pool = FailurePool.from_json(extra["pool"], max_attempts=cfg.replay.max_attempts)
+            source.pool = pool
+            torch_gen.set_state(mine["torch_gen"])
+            collector.load_state_dict(mine.get("collector"), episodes)
+        elif stage == 1 and cfg.replay.enabled and cfg.replay.seed_episodes > 0:
+            _seed_pool(cfg, collector, source, pool, dist)
+        with Bars(progress and dist.is_main) as bars:
+            bar = bars.add(f"stage {stage}", cfg.ppo.rollout_epochs, start_epoch)
+            for epoch in range(start_epoch, cfg.ppo.rollout_epochs):
+                t0 = time.perf_counter()
+                rollout = collector.collect_epoch(source, rank_batch, cfg.ppo.rollout, cfg.ppo.gamma, cfg.ppo.lam)
+                t_roll = time.perf_counter() - t0
+                if min(dist.gather(len(rollout.transitions))) == 0:  # a rank had no task left to play
+                    break
+                outcomes = [o for part in dist.gather(rollout.outcomes) for o in part]
+                step_events = _sum_counts(dist.gather(step_event_counts(rollout.transitions)))
+                update_pool(pool, outcomes)
+                _even_out(rollout, dist)
+                metrics = ppo_update(policy, rollout, cfg, loop.step, torch_gen, reference, global_batch=rank_batch)
+                lrs = loop.lrs()
+                loop.schedule_step()
+                record = {
+                    "update": epoch + 1, "stage": stage, "env_steps": len(rollout.transitions) * dist.world_size,
+                    "episodes": len(outcomes), "mean_return": mean_or_zero(o.ret for o in outcomes),
+                    "success_rate": mean_or_zero(o.success for o in outcomes),
+                    "replay_success_rate": mean_or_zero(o.success for o in outcomes if o.replay),
+                    "replay_share": mean_or_zero(o.replay for o in outcomes),
+                    "events": event_counts(outcomes), "step_events": step_events, "invalid_actions": rollout.invalid_actions,
+                    "replay": pool.counts(), "scene_mix": _scene_mix(outcomes),
+                    "fresh_tasks": source.fresh, "replayed_tasks": source.replays,
+                    "budget_share": (source.fresh + source.replays) * dist.world_size / max(1, len(train_eps)),
+                    "rollout_s": round(t_roll, 3), "update_s": round(time.perf_counter() - t0 - t_roll, 3),
+                    **metrics, **lrs,
+                }
+                loop.log(record)
+                finished = all(dist.gather(source.exhausted))  # the fresh-task budget of this stage is used
+                ranks = dist.gather({"source": source.state_dict(), "torch_gen": torch_gen.get_state(),
+                                     "collector": collector.state_dict()})
+                loop.save_state({"epoch": epoch + 1, "meta": meta, "pool": pool.to_json(), "ranks": ranks,
+                                 "finished": finished})
+                bars.advance(bar, info=f"SR {100 * record['success_rate']:.0f}%  return {record['mean_return']:+.2f}  "
+                                       f"kl_ref {record['kl_ref']:.4f}  pool {record['replay']}")
+                if stop_after is not None and epoch + 1 >= stop_after and epoch + 1 < cfg.ppo.rollout_epochs:
+                    return out
+                if finished:
+                    break
+    finally:
+        collector.close()
     _check_ranks_agree(dist, policy, pool)
     if dist.is_main:
         pool.save(out / POOL_FILE)
