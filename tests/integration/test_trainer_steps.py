@@ -112,3 +112,39 @@ def test_resume_after_the_budget_ended_the_stage(tiny_run, tmp_path):
     assert torch.load(cut / "train_state.pt", weights_only=False)["extra"]["finished"]
     train_stage(cfg, 1, out=cut, progress=False, resume=True)
     _assert_same_run(full, cut)
+
+
+def test_time_limit_as_truncation_bootstraps_from_the_final_observation(tiny_run):
+    """events.timeout_is_truncation: the last step of a timed-out episode is truncated (not
+    terminated) and its next_value is V(final observation), as GAE needs."""
+    from recoverfly.data.prepare import load_dataset
+    from recoverfly.policy.checkpoint import load_policy
+    from recoverfly.policy.decode import act
+    from recoverfly.policy.inputs import build_inputs
+    from recoverfly.rl.rollout import Collector, policy_obs
+    from recoverfly.sim.vector import VectorEnv
+
+    train = load_dataset(cfg_with(tiny_run)).split("train")
+    cfg = cfg_with(tiny_run, "events.max_steps=3", "events.timeout_is_truncation=true")
+    policy = load_policy(cfg.run_dir / "init" / "policy", cfg)
+    finals = {}
+
+    class Recording(VectorEnv):
+        def step(self, actions):
+            out = super().step(actions)
+            for i, info in enumerate(out[4]):
+                if info.get("episode") and out[3][i]:
+                    finals[info["episode"]["id"]] = policy_obs(info["final_observation"])
+            return out
+
+    factory = lambda num_envs, episode_source: Recording(cfg, num_envs=num_envs, episode_source=episode_source)
+    collector = Collector(policy, factory, 2, 0.6, torch.Generator().manual_seed(0))
+    tasks = iter(train[:4])
+    try:
+        rollout = collector.collect(lambda: next((t, False) for t in tasks), 1, 0.995, 0.97)
+    finally:
+        collector.close()
+    timed_out = [t for t in rollout.transitions if t.truncated]
+    assert timed_out and all(not t.terminated for t in timed_out)
+    values = act(policy, build_inputs(policy, [finals[t.task_id] for t in timed_out]), greedy=True).values
+    assert [t.next_value for t in timed_out] == pytest.approx(values.tolist(), abs=1e-6)
