@@ -107,16 +107,15 @@ def build_report(cfg: RecoverflyConfig, kind: str, run_dirs: list[Path], out: Pa
 
     if kind not in REPORT_KINDS:
         raise UserError(f"report {kind!r}: allowed kinds are {', '.join(REPORT_KINDS)}")
+    study = kind if kind in ("ablations", "sampling", "ppo") else None
     if not run_dirs:
-        if kind in ("ablations", "sampling", "ppo"):
-            run_dirs = [cfg.run_dir / "studies" / kind]
-        elif kind == "replay":
-            run_dirs = [cfg.run_dir / "studies" / "ablations"]
-        else:
-            run_dirs = [cfg.run_dir]
+        if kind == "replay":
+            study = "ablations"  # failure replay's own comparison: ablation IDs 1 -> 2
+        run_dirs = [cfg.run_dir / "studies" / study] if study else [cfg.run_dir]
     for d in run_dirs:
         if not Path(d).is_dir():
-            hint = f"recoverfly study --study {kind}" if kind in ("ablations", "sampling", "ppo") else "recoverfly pipeline"
+            hint = f"recoverfly study --study {study}" if study else "recoverfly pipeline"
             raise MissingPrerequisite(f"{d} does not exist: run `{hint}` first")
     return report(kind, [Path(d) for d in run_dirs], Path(out) if out else cfg.run_dir / "report",
-                  console=console, seeds=[str(s) for s in cfg.eval.seeds])
+                  console=console, seeds=[str(s) for s in cfg.eval.seeds],
+                  rare_threshold=cfg.curriculum.rare_threshold)

@@ -14,7 +14,7 @@ from pathlib import Path
 from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EVAL_SPLITS
 from recoverfly.errors import DataError, UserError
-from recoverfly.eval.agents import Agent, make_agent
+from recoverfly.eval.agents import BASELINES, Agent, make_agent
 from recoverfly.eval.runner import run_jobs
 from recoverfly.progress import Bars
 from recoverfly.io import write_json
@@ -63,18 +63,38 @@ def _read_done(path: Path) -> list[dict]:
     return done
 
 
+def policy_key(policy: str | None, agent: Agent) -> str:
+    """How eval_meta.json names the policy: a baseline by name, a checkpoint directory by its
+    resolved path, so `--out /tmp/x` and, from /tmp, `--out x` are the same evaluation."""
+    if not policy:
+        return agent.name
+    if policy not in BASELINES and Path(policy).exists():
+        return str(Path(policy).resolve())
+    return str(policy)
+
+
+def _same_meta(old: dict, meta: dict) -> bool:
+    """Equal, or equal once a relative policy path that an older version stored is resolved
+    (from the current directory), so existing evaluations are not played again."""
+    policy = old.get("policy")
+    if old == meta or not isinstance(policy, str) or policy in BASELINES or Path(policy).is_absolute():
+        return old == meta
+    return Path(policy).exists() and {**old, "policy": str(Path(policy).resolve())} == meta
+
+
 def _check_meta(out_dir: Path, meta: dict) -> None:
     """Refuse to mix results of another policy or protocol into one directory."""
     path = out_dir / "eval_meta.json"
     if path.is_file():
         old = json.loads(path.read_text())
-        if old != meta:
+        if not _same_meta(old, meta):
             changed = sorted(k for k in set(old) | set(meta) if old.get(k) != meta.get(k))
             raise UserError(
                 f"{out_dir} holds results of another evaluation ({', '.join(changed)} differ): "
                 "use another --out or delete that directory"
             )
-        return
+        if old == meta:
+            return
     write_json(path, meta)
 
 
@@ -99,7 +119,7 @@ def evaluate(
     _check_meta(
         out_dir,
         {
-            "policy": str(policy) if policy else agent.name,
+            "policy": policy_key(policy, agent),
             "policy_config": getattr(agent, "fingerprint", None),
             "data": cfg.section_hash("data"),
             "protocol": protocol_hash(cfg),

@@ -6,6 +6,8 @@ Layouts read (see docs/ARCHITECTURE.md):
 - study dir: `study.json` = {"study": name, "kind"?: ablations|sampling|ppo,
   "replay_pair"?: [baseline, new], "variants": [{"name", "label", "components": {...}}]},
   `<variant>/eval/final/...`, `<variant>/stage*/...`, `init/eval/init/metrics.json`.
+- replay report: a study dir, or any two of: an evaluation dir (`RUN/eval/<policy>/`, holding
+  episodes.jsonl) or a run/variant dir (its eval/final, else its eval/init).
 Anything missing is named in the table notes (or raises MissingPrerequisite when nothing at all
 is there), never skipped silently.
 """
@@ -185,47 +187,94 @@ def _episodes_or_note(path: Path, notes: list[str]) -> list[dict] | None:
     return None
 
 
-def replay_section(run_dirs: Sequence[Path], fig_dir: Path | None = None) -> Section:
-    """Table 6 from a study dir (its `replay_pair`, else its first two variants) or two run dirs;
-    with `fig_dir`, also Figures 6 and 7 of the second (replay-enabled) run's training."""
-    run_dirs = [Path(p) for p in run_dirs]
+NOT_TRAINED = ("expert", "random", "fixed", "init")  # evaluations with no training run behind them
+
+
+@dataclass(frozen=True)
+class Evaluated:
+    """One side of a paired comparison: its episode results, its name in the table, and the
+    run directory whose training produced it (None for an untrained policy)."""
+
+    episodes: Path
+    label: str
+    train_dir: Path | None
+
+
+def evaluated_policy(path: Path, label: str | None = None) -> Evaluated:
+    """A replay argument, read as an evaluation directory (it holds episodes.jsonl, e.g.
+    RUN/eval/init) or a run/variant directory: its final policy's evaluation, or its initial
+    one when it has only eval/init (a study's init/). The label says which one was used."""
+    path = Path(path)
+    if (path / "episodes.jsonl").is_file() or path.parent.name == "eval":
+        run = path.parent.parent if path.parent.name == "eval" else None
+        name = f"{run.name}/eval/{path.name}" if run is not None else path.name
+        return Evaluated(path / "episodes.jsonl", label or name, run if path.name not in NOT_TRAINED else None)
+    final, init = (path / "eval" / n / "episodes.jsonl" for n in ("final", "init"))
+    if not final.is_file() and init.is_file():
+        return Evaluated(init, f"{label or path.name} (initial policy)", None)
+    return Evaluated(final, label or f"{path.name} (final policy)", path)
+
+
+def _replay_pair(run_dirs: Sequence[Path]) -> tuple[Evaluated, Evaluated, str]:
+    """The two evaluations to pair and the table's name prefix: a study's `replay_pair` (else
+    its first two variants), or two evaluation / run directories (baseline, new)."""
     if len(run_dirs) == 1 and (run_dirs[0] / "study.json").is_file():
         study = load_study(run_dirs[0])
         names = study.get("replay_pair") or [v["name"] for v in study["variants"][:2]]
         if len(names) != 2:
             raise DataError(f"{run_dirs[0] / 'study.json'}: need two variants for paired transitions")
         labels = {v["name"]: v.get("label", v["name"]) for v in study["variants"]}
-        study_name = study["study"]
-        pair = [(run_dirs[0] / n, labels.get(n, n)) for n in names]
-    elif len(run_dirs) == 2:
-        pair = [(d, d.name) for d in run_dirs]
-        study_name = "replay"
-    else:
-        raise UserError("replay report needs one study directory or exactly two run directories (baseline, new)")
+        base, new = (evaluated_policy(run_dirs[0] / n, labels.get(n, n)) for n in names)
+        return base, new, study["study"]
+    if len(run_dirs) == 2:
+        return evaluated_policy(run_dirs[0]), evaluated_policy(run_dirs[1]), "replay"
+    raise UserError("replay report needs one study directory or exactly two evaluation or run directories "
+                    "(baseline, new)")
+
+
+def replay_section(run_dirs: Sequence[Path], fig_dir: Path | None = None) -> Section:
+    """Table 6 between any two evaluated policies on the same tasks (see `_replay_pair`); with
+    `fig_dir`, also Figures 6 and 7 of the new policy's training, when it was trained."""
+    base, new, name = _replay_pair([Path(p) for p in run_dirs])
     notes: list[str] = []
-    (base_dir, base_label), (new_dir, new_label) = pair
-    base = _episodes_or_note(base_dir / "eval" / "final" / "episodes.jsonl", notes)
-    new = _episodes_or_note(new_dir / "eval" / "final" / "episodes.jsonl", notes)
-    if base is not None and new is not None:
-        by_split: dict[str, Any] = transitions_by_split(base, new)
+    base_eps = _episodes_or_note(base.episodes, notes)
+    new_eps = _episodes_or_note(new.episodes, notes)
+    if base_eps is not None and new_eps is not None:
+        by_split: dict[str, Any] = transitions_by_split(base_eps, new_eps)
+        notes.append(f"Baseline episodes: {base.episodes}; new episodes: {new.episodes}")
     else:
         by_split = {s: None for s in (*EVAL_SPLIT_NAMES, "all")}
-    title = f"Paired outcome transitions: {base_label} → {new_label}"
-    table = _named(replay_table(by_split, title, notes), {"study": study_name})
-    section = Section(f"Failure replay ({base_dir} → {new_dir})", [table])
+    title = f"Paired outcome transitions: {base.label} → {new.label}"
+    table = _named(replay_table(by_split, title, notes), {"study": name})
+    section = Section(f"Failure replay ({base.episodes.parent} → {new.episodes.parent})", [table])
     if fig_dir is not None:
-        _replay_figures(new_dir, Path(fig_dir), section)
+        if new.train_dir is None:
+            section.notes.append(f"no training figures: {new.label} is not a trained policy")
+        else:
+            _replay_figures(new.train_dir, Path(fig_dir), section)
     return section
 
 
+def _cold_start(run_dir: Path, section: Section) -> dict[str, int] | None:
+    """The failures that seeded stage 1's replay pool (see figures.cold_start_failures)."""
+    log, pool = run_dir / "stage1" / "log.jsonl", run_dir / "stage1" / "replay_pool.json"
+    if not (log.is_file() and pool.is_file()):
+        return None
+    cold = figures.cold_start_failures(read_jsonl(log), _read_json(pool))
+    if cold is None:
+        section.notes.append(f"cold-start failures not shown: {log} lacks the first update's pool counts")
+    return cold
+
+
 def _replay_figures(run_dir: Path, fig_dir: Path, section: Section) -> None:
-    """Figure 6 (failure events during training) and Figure 7 (final pool states) of one run."""
+    """Figure 6 (failure events during training, cold start included) and Figure 7 (final pool
+    states) of one run."""
     logs, missing = stage_logs(run_dir)
     if not logs:
         section.notes += [f"missing: {p}" for p in missing]
     else:
         section.figures.append(figures.failure_events_figure(
-            [r for stage in logs for r in stage], fig_dir / "failure_events.png"))
+            [r for stage in logs for r in stage], fig_dir / "failure_events.png", _cold_start(run_dir, section)))
     pools = [run_dir / s / "replay_pool.json" for s in reversed(STAGES) if (run_dir / s / "replay_pool.json").is_file()]
     if pools:
         section.figures.append(figures.replay_states_figure(_read_json(pools[0]), fig_dir / "replay_pool.png"))
@@ -233,17 +282,21 @@ def _replay_figures(run_dir: Path, fig_dir: Path, section: Section) -> None:
         section.notes.append(f"missing: {run_dir}/stage*/replay_pool.json")
 
 
-def training_figures(run_dir: Path, fig_dir: Path) -> Section:
-    """Figures 6, 7 and 9 from a run dir's stage logs, replay pool and dataset manifest."""
+def training_figures(run_dir: Path, fig_dir: Path, rare_threshold: int | None = None) -> Section:
+    """Figures 6, 7 and 9 from a run dir's stage logs, replay pool and dataset manifest; the
+    curriculum's `rare_threshold` marks Figure 9's rare scenes (a note says when it is not given)."""
     run_dir, fig_dir = Path(run_dir), Path(fig_dir)
     section = Section(f"Training ({run_dir})")
     _replay_figures(run_dir, fig_dir, section)
     manifest = run_dir / "data" / "manifest.json"
     if manifest.is_file():
         try:
-            section.figures.append(figures.scene_distribution_figure(_read_json(manifest), fig_dir / "scene_distribution.png"))
+            section.figures.append(figures.scene_distribution_figure(
+                _read_json(manifest), fig_dir / "scene_distribution.png", rare_threshold))
         except (KeyError, TypeError, AttributeError) as exc:
             raise DataError(f"{manifest}: no per-scene training counts ({exc})") from None
+        if rare_threshold is None:
+            section.notes.append("scene distribution: rare scenes not marked (no curriculum.rare_threshold given)")
     else:
         section.notes.append(f"missing: {manifest}")
     return section
@@ -265,7 +318,8 @@ def study_sections(study_dir: Path, fig_dir: Path, seeds: Seeds = None) -> list[
     return [ppo_section(study_dir, fig_dir, seeds)]
 
 
-def all_sections(run_dirs: Sequence[Path], fig_dir: Path, seeds: Seeds = None) -> list[Section]:
+def all_sections(run_dirs: Sequence[Path], fig_dir: Path, seeds: Seeds = None,
+                 rare_threshold: int | None = None) -> list[Section]:
     """Everything: per run dir its main tables and training figures, per study its tables."""
     sections: list[Section] = []
     prefix_runs = len([d for d in run_dirs if not (Path(d) / "study.json").is_file()]) > 1
@@ -274,7 +328,7 @@ def all_sections(run_dirs: Sequence[Path], fig_dir: Path, seeds: Seeds = None) -
             sections += study_sections(d, fig_dir / d.name, seeds)
             continue
         sections.append(main_section(d, d.name if prefix_runs else "", seeds))
-        sections.append(training_figures(d, fig_dir / d.name if prefix_runs else fig_dir))
+        sections.append(training_figures(d, fig_dir / d.name if prefix_runs else fig_dir, rare_threshold))
         studies = d / "studies"
         for sd in sorted(studies.iterdir()) if studies.is_dir() else []:
             if (sd / "study.json").is_file():
@@ -298,7 +352,8 @@ def report_markdown(sections: Iterable[Section], out_dir: Path) -> str:
     return "\n".join(lines)
 
 
-def build_sections(kind: str, run_dirs: Sequence[Path], out_dir: Path, seeds: Seeds = None) -> list[Section]:
+def build_sections(kind: str, run_dirs: Sequence[Path], out_dir: Path, seeds: Seeds = None,
+                   rare_threshold: int | None = None) -> list[Section]:
     """The tables, figures (written under `out_dir/figures`) and notes of one report kind."""
     if kind not in REPORT_KINDS:
         raise UserError(f"unknown report {kind!r}; choose one of {', '.join(REPORT_KINDS)}")
@@ -319,22 +374,23 @@ def build_sections(kind: str, run_dirs: Sequence[Path], out_dir: Path, seeds: Se
         return [ppo_section(d, fig_dir, seeds) for d in run_dirs]
     if kind == "replay":
         return [replay_section(run_dirs, fig_dir)]
-    return all_sections(run_dirs, fig_dir, seeds)
+    return all_sections(run_dirs, fig_dir, seeds, rare_threshold)
 
 
 def report(kind: str, run_dirs: Sequence[Path], out_dir: Path, formats: Sequence[str] = FORMATS,
-           console: Any | None = None, seeds: Seeds = None) -> list[Path]:
+           console: Any | None = None, seeds: Seeds = None, rare_threshold: int | None = None) -> list[Path]:
     """Build one kind of report into `out_dir`; returns every file written.
 
     `formats` picks the table files (md, tex, csv); `console` (a rich Console) also gets each
     table printed; `seeds` (e.g. cfg.eval.seeds) are the seeds every row must cover, default
-    every seed any row has. `all` additionally writes `report.md` embedding tables and figures.
+    every seed any row has; `rare_threshold` (cfg.curriculum.rare_threshold) marks the rare
+    scenes of Figure 9. `all` additionally writes `report.md` embedding tables and figures.
     """
     bad = [f for f in formats if f not in FORMATS]
     if bad:
         raise UserError(f"unknown table format(s) {', '.join(bad)}; choose from {', '.join(FORMATS)}")
     out_dir = Path(out_dir)
-    sections = build_sections(kind, run_dirs, out_dir, seeds)
+    sections = build_sections(kind, run_dirs, out_dir, seeds, rare_threshold)
     written: list[Path] = []
     for s in sections:
         for t in s.tables:

@@ -55,12 +55,63 @@ def failure_event_counts(log_records: Iterable[Mapping[str, Any]]) -> dict[str, 
     return counts
 
 
-def failure_events_figure(log_records: Iterable[Mapping[str, Any]], path: Path) -> Path:
+def cold_start_failures(stage1_log: Sequence[Mapping[str, Any]], stage1_pool: Mapping[str, Any]) -> dict[str, int] | None:
+    """Failure types of the replay-pool entries seeded before stage 1's first update.
+
+    The cold start (the initial policy's failures on fresh tasks, `trainer._seed_pool`) writes
+    no log record, so Figure 6 would leave those failures out although Figure 7's pool holds
+    them. They are read back from what is recorded: pool entries keep insertion order, so the
+    seeded ones come first; their number is the pool size after update 1 (the sum of its
+    `replay` state counts) minus the fresh failures of update 1 (its failure events minus its
+    failed replays: `replay_share` x `episodes` replays, `replay_success_rate` of them solved).
+    That count is exact when update 1's fresh failures are all new tasks, as stage 1's
+    empirical sampler repeats no task within a pass. The type counted is each entry's latest
+    failure: a seeded entry that later failed a replay carries that replay's termination.
+    None when the first update's record lacks those fields (then nothing is added).
+    """
+    first = [r for r in stage1_log if r.get("update") == 1]
+    if not first or not all(k in first[0] for k in ("replay", "episodes", "replay_share", "replay_success_rate")):
+        return None
+    rec = first[0]
+    replays = round(float(rec["replay_share"]) * int(rec["episodes"]))
+    failed_replays = replays - round(float(rec["replay_success_rate"]) * replays)
+    fresh_failures = sum(failure_event_counts([rec]).values()) - failed_replays
+    seeded = max(0, sum(int(v) for v in rec["replay"].values()) - fresh_failures)
+    counts: dict[str, int] = {}
+    for entry in list(stage1_pool.get("entries", []))[:seeded]:
+        counts[str(entry["failure"])] = counts.get(str(entry["failure"]), 0) + 1
+    return counts
+
+
+def failure_events_figure(log_records: Iterable[Mapping[str, Any]], path: Path,
+                          cold_start: Mapping[str, int] | None = None) -> Path:
+    """Figure 6: failure events of the training rollouts, with the cold-start failures that
+    seeded the pool (`cold_start_failures`) stacked on top as their own labelled segment."""
     counts = failure_event_counts(log_records)
-    total = sum(counts.values())
-    return _save(_bars(list(counts), list(counts.values()),
-                       f"{total} closed-loop failure events during training", "events",
-                       _COLOURS[: len(counts)]), path)
+    cold = {k: int(v) for k, v in (cold_start or {}).items() if v}
+    for name in cold:
+        counts.setdefault(name, 0)
+    labels = list(counts)
+    logged = [counts[k] for k in labels]
+    seeded = [cold.get(k, 0) for k in labels]
+    total = sum(logged) + sum(seeded)
+    title = f"{total} closed-loop failure events during training"
+    if not cold:
+        return _save(_bars(labels, logged, title, "events", _COLOURS[: len(labels)]), path)
+    fig = _bars(labels, logged, f"{title}\n(incl. {sum(seeded)} cold-start failures that seeded the pool)",
+                "events", _COLOURS[0])
+    ax = fig.axes[0]
+    for text in list(ax.texts):  # per segment: its count inside, the bar's total on top
+        text.remove()
+    bottom = ax.containers[0]
+    bottom.set_label("training rollouts (stage logs)")
+    top = ax.bar(range(len(labels)), seeded, bottom=logged, color=_COLOURS[1], label="cold start (from pool)")
+    room = 0.08 * max(a + b for a, b in zip(logged, seeded))  # a segment too thin for its own label
+    ax.bar_label(bottom, labels=[f"{v:g}" if v >= room and v else "" for v in logged], label_type="center", fontsize=7)
+    ax.bar_label(top, labels=[f"{v:g}" if v >= room and v else "" for v in seeded], label_type="center", fontsize=7)
+    ax.bar_label(top, labels=[f"{a + b:g}" for a, b in zip(logged, seeded)], fontsize=8)
+    ax.legend(fontsize=8, frameon=False)
+    return _save(fig, path)
 
 
 def pool_state_counts(pool: Mapping[str, Any]) -> dict[str, int]:
@@ -108,11 +159,28 @@ def train_scene_counts(manifest: Mapping[str, Any]) -> list[tuple[str, int]]:
     return sorted(((str(s), int(c)) for s, c in counts.items()), key=lambda sc: (-sc[1], sc[0]))
 
 
+def scene_rarity(manifest: Mapping[str, Any], rare_threshold: int | None) -> list[tuple[str, int, bool]]:
+    """(scene, training episodes, rare) in decreasing count; rare as the stage-2 curriculum
+    defines it, N_c < rare_threshold (none without a threshold)."""
+    return [(s, c, rare_threshold is not None and c < rare_threshold) for s, c in train_scene_counts(manifest)]
+
+
 def scene_distribution_figure(manifest: Mapping[str, Any], path: Path, rare_threshold: int | None = None) -> Path:
-    """Training episodes per scene, long tail (Figure 9); rare scenes in a second colour."""
-    pairs = train_scene_counts(manifest)
-    colours = [_COLOURS[3] if rare_threshold is not None and c < rare_threshold else _COLOURS[0]
-               for _, c in pairs]
-    return _save(_bars([s for s, _ in pairs], [c for _, c in pairs],
-                       f"Training episodes per scene ({sum(c for _, c in pairs)} total)",
-                       "episodes", colours, rotate=True), path)
+    """Training episodes per scene, long tail (Figure 9); with the curriculum's
+    `rare_threshold`, rare scenes in a second colour, named in the legend and title."""
+    rows = scene_rarity(manifest, rare_threshold)
+    total = sum(c for _, c, _ in rows)
+    rare = [c for _, c, r in rows if r]
+    title = f"Training episodes per scene ({total} total)"
+    if rare_threshold is not None:
+        title += f"\n{len(rare)} rare scenes (< {rare_threshold} episodes): {sum(rare)} episodes, " \
+                 f"{100 * sum(rare) / max(total, 1):.2f}%"
+    colours = [_COLOURS[3] if r else _COLOURS[0] for _, _, r in rows]
+    fig = _bars([s for s, _, _ in rows], [c for _, c, _ in rows], title, "episodes", colours, rotate=True)
+    if rare_threshold is not None:
+        from matplotlib.patches import Patch
+
+        fig.axes[0].legend(handles=[Patch(color=_COLOURS[0], label=f"common (≥ {rare_threshold})"),
+                                    Patch(color=_COLOURS[3], label=f"rare (< {rare_threshold})")],
+                           fontsize=8, frameon=False)
+    return _save(fig, path)

@@ -14,6 +14,7 @@ import os
 from pathlib import Path
 from typing import Iterable
 
+from rich.cells import cell_len
 from rich.table import Table as RichTable
 from rich.text import Text
 
@@ -206,16 +207,136 @@ def to_csv(table: Table) -> str:
 
 
 # -- rich -------------------------------------------------------------------------------
-def to_rich(table: Table) -> RichTable:
-    notes = table.all_notes()
-    rt = RichTable(title=table.title, caption="\n".join(notes) or None, caption_justify="left")
-    first_of_group = {start for _, start, _ in table.groups()}
+class TerminalTable:
+    """A `Table` for a rich Console, fitted to its width when printed.
+
+    Whole when it fits; otherwise split into parts that each repeat the label column and hold
+    one column group (Full / Easy / Hard; components / SR) or, on a very narrow console, as many
+    columns as fit. Value columns get the width of their widest line, so a number is never cut
+    to "…"; headers and row labels wrap instead.
+    """
+
+    def __init__(self, table: Table) -> None:
+        self.table = table
+
+    def __rich_console__(self, console, options):
+        yield from terminal_parts(self.table, options.max_width)
+
+
+def to_rich(table: Table) -> TerminalTable:
+    return TerminalTable(table)
+
+
+def _width(texts: Iterable[str]) -> int:
+    return max((cell_len(line) for t in texts for line in t.split("\n")), default=1)
+
+
+def _min_header(text: str) -> int:
+    """The longest word of a header: narrower, a header would split inside a word."""
+    return max((cell_len(w) for w in text.split()), default=1)
+
+
+def _value_widths(table: Table, body: list[list[Text]]) -> list[int]:
+    """Column j's width: its widest value line, and at least the longest word of its label."""
+    return [max(_width(str(r[j]) for r in body), _min_header(c.label)) for j, c in enumerate(table.columns)]
+
+
+def _heads(table: Table, cols: list[int], groups: bool) -> dict[int, str]:
+    """Each column's header; with `groups`, the group label heads the first column of each run."""
+    heads = {}
+    for k, j in enumerate(cols):
+        c = table.columns[j]
+        first = k > 0 and table.columns[cols[k - 1]].group != c.group
+        heads[j] = f"{c.group}\n{c.label}" if groups and c.group and first else c.label
+    return heads
+
+
+def _widened(widths: list[int], heads: dict[int, str]) -> list[int]:
+    """The widths, widened where a shown header (group label included) has a longer word."""
+    out = list(widths)
+    for j, head in heads.items():
+        out[j] = max(out[j], _min_header(head))
+    return out
+
+
+def _units(table: Table) -> list[tuple[str, list[int]]]:
+    """The columns after the label column, as runs of one group: (group label, column indices)."""
+    units: list[tuple[str, list[int]]] = []
+    for j, c in enumerate(table.columns[1:], start=1):
+        if units and units[-1][0] == c.group:
+            units[-1][1].append(j)
+        else:
+            units.append((c.group, [j]))
+    return units
+
+
+def _fits(widths: list[int], cols: list[int], label_min: int, max_width: int) -> bool:
+    """Whether the label column (at least `label_min` wide) and `cols` fit: 2 cells of padding
+    and 1 border per column, plus the closing border."""
+    return label_min + 3 + sum(widths[j] + 3 for j in cols) + 1 <= max_width
+
+
+def _parts(table: Table, widths: list[int], label_min: int, max_width: int) -> list[tuple[str, list[int]]]:
+    """Column groups packed greedily into parts that fit; a group too wide alone is cut into
+    runs of columns. `widths` are without group labels (a one-group part has its label in
+    the title)."""
+    def merged_fits(cols: list[int]) -> bool:  # a part of several groups shows their labels
+        return _fits(_widened(widths, _heads(table, [0, *cols], True)), cols, label_min, max_width)
+
+    parts: list[tuple[str, list[int]]] = []
+    for group, cols in _units(table):
+        if parts and merged_fits(parts[-1][1] + cols):
+            parts[-1] = (f"{parts[-1][0]}, {group}".strip(", "), parts[-1][1] + cols)
+            continue
+        if _fits(widths, cols, label_min, max_width):
+            parts.append((group, list(cols)))
+            continue
+        run: list[int] = []
+        for j in cols:
+            if run and not _fits(widths, run + [j], label_min, max_width):
+                parts.append((group, run))
+                run = []
+            run.append(j)
+        parts.append((group, run))
+    return parts
+
+
+def terminal_parts(table: Table, max_width: int) -> list[RichTable]:
+    """The rich tables that print `table` within `max_width` columns (see TerminalTable)."""
     body = [_rich_row(row, table.columns) for row in table.rows]
-    for j, c in enumerate(table.columns):  # a group label heads only the first column of its run
-        group = c.group if j in first_of_group else ""
-        rt.add_column(f"{group}\n{c.label}" if c.group else c.label, justify=c.align, no_wrap=j == 0)
+    widths = _value_widths(table, body)
+    label_full = max(widths[0], _width([table.columns[0].label]))
+    label_min = min(label_full, 12)
+    everything = list(range(len(table.columns)))
+    whole = _widened(widths, _heads(table, everything, True))
+    if _fits(whole, everything[1:], label_full, max_width):
+        return [_rich_part(table, body, whole, everything, table.title, True, label_full)]
+    parts = _parts(table, widths, label_min, max_width)
+    out = []
+    for i, (group, cols) in enumerate(parts):
+        cols = [0, *cols]
+        groups = len({table.columns[j].group for j in cols[1:]}) > 1
+        title = f"{table.title} — {group} ({i + 1}/{len(parts)})" if len(parts) > 1 and group else table.title
+        part_widths = _widened(widths, _heads(table, cols, groups)) if groups else widths
+        room = max_width - 4 - sum(part_widths[j] + 3 for j in cols[1:])
+        out.append(_rich_part(table, body, part_widths, cols, title, groups,
+                              max(label_min, min(label_full, room)), caption=i == len(parts) - 1))
+    return out
+
+
+def _rich_part(table: Table, body: list[list[Text]], widths: list[int], cols: list[int], title: str,
+               groups: bool, label_width: int, caption: bool = True) -> RichTable:
+    """One rich table of the columns `cols` (see `_heads` for `groups`); the notes go in the
+    caption of the last part."""
+    notes = table.all_notes() if caption else []
+    rt = RichTable(title=title, caption="\n".join(notes) or None, caption_justify="left")
+    heads = _heads(table, cols, groups)
+    for j in cols:
+        rt.add_column(heads[j], justify=table.columns[j].align, width=label_width if j == 0 else widths[j],
+                      overflow="fold")
     for i, texts in enumerate(body):
-        rt.add_row(*texts, end_section=i + 1 < len(table.rows) and table.rows[i + 1].rule_before)
+        rt.add_row(*(texts[j] for j in cols),
+                   end_section=i + 1 < len(table.rows) and table.rows[i + 1].rule_before)
     return rt
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, Literal, Mapping, Sequence
 
-from recoverfly.eval.metrics import EVAL_SPLIT_NAMES
+from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, METRIC_KEYS, SUBSETS, mean_std
 
 Better = Literal["higher", "lower"]
 SPLIT_LABELS = {"seen": "Seen", "unseen-map": "Unseen Map", "unseen-object": "Unseen Object"}
@@ -115,12 +115,8 @@ def rank_columns(table: Table) -> Table:
     return table
 
 
-def _seed_note(split_block: Mapping[str, Any], expected: Sequence[str]) -> str | None:
-    present = [s for s, v in split_block.get("per_seed", {}).items() if v.get("full", {}).get("n", 0) > 0]
-    lacking = [s for s in expected if s not in present]
-    if lacking:
-        return f"{len(present)} of {len(expected)} seeds (missing seed {', '.join(lacking)})"
-    return None
+def _n(seed_block: Mapping[str, Any], subset: str = "full") -> int:
+    return int(seed_block.get(subset, {}).get("n", 0) or 0)
 
 
 def expected_seeds(entries: Sequence[Entry], split: str) -> list[str]:
@@ -132,14 +128,84 @@ def expected_seeds(entries: Sequence[Entry], split: str) -> list[str]:
     return sorted(seeds, key=lambda s: (len(s), s))
 
 
-def _split_state(entry: Entry, split: str, seeds: Sequence[str]) -> tuple[Mapping | None, str | None]:
-    """The split's block and a note if the entry is missing, lacks the split or some seeds."""
+def expected_episodes(entries: Sequence[Entry], split: str) -> int:
+    """Episode results a complete seed has on `split`: the most any seed of any entry has.
+
+    Read from metrics.json's `per_seed[seed]["full"]["n"]`. Not the manifest's split size:
+    `eval.max_episodes` caps every policy below it on purpose, and study directories hold no
+    manifest. The policies of one table are evaluated on the same tasks, so a seed with fewer
+    results than the largest count is an interrupted or partial evaluation. (A shortfall that
+    every policy shares cannot be seen this way, so the table notes state the count.)
+    """
+    counts = [_n(v) for e in entries if e.metrics and split in e.metrics
+              for v in e.metrics[split].get("per_seed", {}).values()]
+    return max(counts, default=0)
+
+
+@dataclass(frozen=True)
+class SplitRef:
+    """What a complete row covers on one split: these seeds, each with `episodes` results."""
+
+    seeds: tuple[str, ...]
+    episodes: int = 0
+
+
+def split_ref(entries: Sequence[Entry], split: str, seeds: Sequence[int | str] | None = None) -> SplitRef:
+    """The given seeds (else every seed any entry has) and the expected episodes per seed."""
+    chosen = [str(x) for x in seeds] if seeds is not None else expected_seeds(entries, split)
+    return SplitRef(tuple(chosen), expected_episodes(entries, split))
+
+
+def _coverage(block: Mapping[str, Any], ref: SplitRef) -> tuple[list[str], str | None]:
+    """The seeds to leave out of the mean (evaluated on only part of the split) and a note
+    naming missing and incomplete seeds, so neither is ever averaged silently."""
+    per_seed = block.get("per_seed", {})
+    present = [s for s, v in per_seed.items() if _n(v) > 0]
+    lacking = [s for s in ref.seeds if s not in present]
+    partial = [s for s in present if _n(per_seed[s]) < ref.episodes]
+    notes = []
+    if lacking:
+        notes.append(f"{len(present)} of {len(ref.seeds)} seeds (missing seed {', '.join(lacking)})")
+    if partial:
+        counts = ", ".join(f"{s} ({_n(per_seed[s])} of {ref.episodes} episodes)" for s in partial)
+        notes.append(f"incomplete seed {counts} left out of the mean")
+    return partial, "; ".join(notes) or None
+
+
+def _reaveraged(block: Mapping[str, Any], drop: Sequence[str]) -> dict[str, Any]:
+    """The split's block averaged again without the seeds in `drop` (mean and population std
+    of the per-seed values, as metrics.json does)."""
+    per_seed = {s: v for s, v in block.get("per_seed", {}).items() if s not in drop}
+    out: dict[str, Any] = {"per_seed": per_seed}
+    for subset in SUBSETS:
+        kept = [v[subset] for v in per_seed.values() if _n(v, subset) > 0]
+        sub: dict[str, Any] = {"n": sum(_n(v, subset) for v in per_seed.values())}
+        for key in METRIC_KEYS:
+            sub[key], sub[f"{key}_std"] = mean_std(k.get(key) for k in kept)
+        out[subset] = sub
+    return out
+
+
+def _split_state(entry: Entry, split: str, ref: SplitRef) -> tuple[Mapping | None, str | None]:
+    """The split's block (incomplete seeds left out) and a note if the entry is missing, lacks
+    the split, or some seeds are missing or incomplete."""
     if entry.metrics is None:
         return None, f"missing: {entry.source}"
     if split not in entry.metrics:
         return None, f"no {split} results in {entry.source}"
     block = entry.metrics[split]
-    return block, _seed_note(block, seeds)
+    partial, note = _coverage(block, ref)
+    return (_reaveraged(block, partial) if partial else block), note
+
+
+def _seed_count(block: Mapping[str, Any] | None) -> int:
+    """Seeds behind a block's means: a std is shown only when there are several."""
+    return sum(_n(v) > 0 for v in block.get("per_seed", {}).values()) if block else 0
+
+
+def _seeds_text(refs: Sequence[SplitRef]) -> str:
+    seeds = {s for r in refs for s in r.seeds}
+    return ", ".join(sorted(seeds, key=lambda s: (len(s), s))) or "none"
 
 
 def main_table(split: str, entries: Sequence[Entry], seeds: Sequence[str] | None = None) -> Table:
@@ -148,12 +214,12 @@ def main_table(split: str, entries: Sequence[Entry], seeds: Sequence[str] | None
     for subset, sub_label in SUBSET_LABELS.items():
         for metric, better in METRIC_BETTER.items():
             columns.append(Column(f"{subset}.{metric}", f"{metric}{ARROWS[better]}", sub_label, better))
-    seeds = [str(x) for x in seeds] if seeds is not None else expected_seeds(entries, split)
+    ref = split_ref(entries, split, seeds)
     table = Table(f"main_{split}", f"Comparison on the Test {SPLIT_LABELS[split]} set", columns)
     for e in entries:
-        block, note = _split_state(e, split, seeds)
+        block, note = _split_state(e, split, ref)
         cells = [Cell(e.label)]
-        multi = block is not None and len(block.get("per_seed", {})) > 1
+        multi = _seed_count(block) > 1
         for subset in SUBSET_LABELS:
             for metric in METRIC_BETTER:
                 sub = block.get(subset, {}) if block else {}
@@ -161,15 +227,18 @@ def main_table(split: str, entries: Sequence[Entry], seeds: Sequence[str] | None
         table.rows.append(Row(cells, e.rule_before, ranked=not e.reference, note=note))
     table.notes.append(
         "NE in metres, other metrics in %; mean ± population std over evaluation seeds "
-        f"({', '.join(seeds) or 'none'}). Bold/underline: best/second-best, reference rows excluded."
+        f"({_seeds_text([ref])}; {ref.episodes} episodes each). Bold/underline: best/second-best, "
+        "reference rows excluded."
     )
     return rank_columns(table)
 
 
-def full_sr(entry: Entry, split: str, seeds: Sequence[str]) -> tuple[float | None, str | None]:
-    """Mean full-split SR of one entry on one split, and a note when it is missing/incomplete."""
-    block, note = _split_state(entry, split, seeds)
-    return (block.get("full", {}).get("SR") if block else None), note
+def full_sr(entry: Entry, split: str, ref: SplitRef) -> tuple[float | None, float | None, str | None]:
+    """Full-split SR of one entry on one split: mean, std (None for a single seed) and a note
+    when it is missing or incomplete."""
+    block, note = _split_state(entry, split, ref)
+    full = block.get("full", {}) if block else {}
+    return full.get("SR"), (full.get("SR_std") if _seed_count(block) > 1 else None), note
 
 
 def _sr_columns(group: str = "") -> list[Column]:
@@ -177,53 +246,66 @@ def _sr_columns(group: str = "") -> list[Column]:
     return cols + [Column("avg", "Avg.", group, "higher")]
 
 
-def _sr_row(entry: Entry, seeds: Mapping[str, Sequence[str]], base: list[float | None] | None):
-    """SR cells per split + unweighted Avg. (None unless every split is there), and notes."""
-    values, notes = [], []
+def _sr_row(entry: Entry, refs: Mapping[str, SplitRef], base: list[float | None] | None):
+    """SR cells (mean ± std) per split + unweighted Avg. (None unless every split is there;
+    no std), and notes."""
+    values, stds, notes = [], [], []
     for split in EVAL_SPLIT_NAMES:
-        value, note = full_sr(entry, split, seeds[split])
+        value, std, note = full_sr(entry, split, refs[split])
         values.append(value)
+        stds.append(std)
         if note and note not in notes:
             notes.append(note)
     values.append(sum(values) / len(values) if all(v is not None for v in values) else None)
+    stds.append(None)
     cells = []
     for i, v in enumerate(values):
         delta = None
         if base is not None and v is not None and base[i] is not None:
             delta = round(v, 2) - round(base[i], 2)
-        cells.append(Cell(v, delta=delta))
+        cells.append(Cell(v, stds[i] if v is not None else None, delta=delta))
     return values, cells, ("; ".join(notes) or None)
 
 
-def _seeds_by_split(entries: Sequence[Entry], seeds: Sequence[str] | None) -> dict[str, list[str]]:
-    """The seeds every row must cover: the given ones, else all seeds any entry evaluated."""
-    if seeds is not None:
-        return {s: [str(x) for x in seeds] for s in EVAL_SPLIT_NAMES}
-    return {s: expected_seeds(entries, s) for s in EVAL_SPLIT_NAMES}
+def _refs_by_split(entries: Sequence[Entry], seeds: Sequence[int | str] | None) -> dict[str, SplitRef]:
+    """What every row must cover per split: the given seeds, else all seeds any entry evaluated."""
+    return {s: split_ref(entries, s, seeds) for s in EVAL_SPLIT_NAMES}
 
 
-def _sr_rows(table: Table, init: Entry | None, entries: Sequence[Entry], seeds: dict[str, list[str]],
+def _sr_seeds_note(refs: Mapping[str, SplitRef]) -> str:
+    """The seeds behind every ± and the episodes each seed covers, so a shortfall shared by
+    every row (which `expected_episodes` cannot see) is visible too."""
+    counts = ", ".join(f"{SPLIT_LABELS[s]} {r.episodes}" for s, r in refs.items())
+    return (f"Full-split SR in %: mean ± population std over evaluation seeds {_seeds_text(list(refs.values()))} "
+            f"(episodes per seed: {counts}); no ± for a single seed.")
+
+
+def _sr_rows(table: Table, init: Entry | None, entries: Sequence[Entry], refs: dict[str, SplitRef],
              leading: Callable[[Entry | None], list[Cell]] = lambda e: []) -> None:
     """The initial policy's row (unranked, the reference) if given, then one row per entry with
     its change against it; `leading(entry)` gives the cells between label and SR (None: init)."""
     base = None
     if init is not None:
-        base, cells, note = _sr_row(init, seeds, None)
+        base, cells, note = _sr_row(init, refs, None)
         table.rows.append(Row([Cell(init.label)] + leading(None) + cells, ranked=False, note=note))
     for i, e in enumerate(entries):
-        _, cells, note = _sr_row(e, seeds, base)
+        _, cells, note = _sr_row(e, refs, base)
         table.rows.append(Row([Cell(e.label)] + leading(e) + cells, rule_before=init is not None and i == 0,
                               note=note))
+    table.notes.append(_sr_seeds_note(refs))
     if init is not None:
-        table.notes.append(f"Parenthesised values: change vs {init.label}; Avg. is the unweighted mean of the splits.")
+        table.notes.append(f"Parenthesised values: change vs {init.label}; Avg. is the unweighted mean of the "
+                           "splits' means.")
 
 
+# The component keys of presets/studies/ablations.yaml (and older spellings) -> Table 4 headers.
 COMPONENT_LABELS = {
     "failure_replay": "Failure Replay",
     "replay": "Failure Replay",
     "reference_kl": "KL Regularization",
     "kl": "KL Regularization",
     "two_stage_curriculum": "Two-Stage Curriculum",
+    "two_stage": "Two-Stage Curriculum",
     "curriculum": "Two-Stage Curriculum",
 }
 
@@ -241,7 +323,7 @@ def ablation_table(init: Entry, variants: Sequence[Entry], components: Sequence[
     columns = [Column("id", "ID", align="left")]
     columns += [Column(f"c.{k}", component_label(k), "Framework Components", align="center") for k in components]
     columns += _sr_columns("Success Rate (%)")
-    seeds = _seeds_by_split([init, *variants], seeds)
+    refs = _refs_by_split([init, *variants], seeds)
     table = Table("ablations", "Incremental ablation (full-split SR, %)", columns)
 
     def checks(v: Entry | None) -> list[Cell]:
@@ -249,7 +331,7 @@ def ablation_table(init: Entry, variants: Sequence[Entry], components: Sequence[
             return [Cell(None) for _ in components]
         return [Cell(bool(v.components[k]) if k in v.components else None) for k in components]
 
-    _sr_rows(table, init, variants, seeds, checks)
+    _sr_rows(table, init, variants, refs, checks)
     return rank_columns(table)
 
 
@@ -261,8 +343,8 @@ def sampling_table(entries: Sequence[Entry], seeds: Sequence[str] | None = None,
     change against it, as in the ablation table."""
     table = Table("sampling", "Scene-sampling strategies (full-split SR, %)",
                   [Column("strategy", "Sampling Strategy", align="left")] + _sr_columns())
-    seeds = _seeds_by_split([e for e in (init, *entries) if e is not None], seeds)
-    _sr_rows(table, init, entries, seeds)
+    refs = _refs_by_split([e for e in (init, *entries) if e is not None], seeds)
+    _sr_rows(table, init, entries, refs)
     return rank_columns(table)
 
 
@@ -271,18 +353,19 @@ def ppo_table(entries: Sequence[Entry], seeds: Sequence[str] | None = None) -> T
     columns = [Column("split", "Evaluation Split", align="left")]
     columns += [Column(f"v{i}", e.label, better="higher") for i, e in enumerate(entries)]
     table = Table("ppo", "Full-split SR (%) of sequence- vs token-level PPO", columns)
-    seeds = _seeds_by_split(entries, seeds)
+    refs = _refs_by_split(entries, seeds)
     for split in EVAL_SPLIT_NAMES:
         cells = [Cell(SPLIT_LABELS[split])]
         for e in entries:
-            value, note = full_sr(e, split, seeds[split])
-            cells.append(Cell(value))
+            value, std, note = full_sr(e, split, refs[split])
+            cells.append(Cell(value, std))
             if note and f"{e.label} — {note}" not in table.notes:
                 table.notes.append(f"{e.label} — {note}")
         numbers = [round(float(c.value), 2) for c in cells[1:] if _is_number(c.value)]
         for c in cells[1:]:
             c.bold = _is_number(c.value) and round(float(c.value), 2) == max(numbers)
         table.rows.append(Row(cells))
+    table.notes.append(_sr_seeds_note(refs))
     return table
 
 

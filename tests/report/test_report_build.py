@@ -6,43 +6,8 @@ import pytest
 from rich.console import Console
 
 from recoverfly.errors import DataError, MissingPrerequisite, UserError
-from recoverfly.eval.metrics import aggregate
 from recoverfly.report.build import report
-
-SPLIT_FILES = ("test-seen", "test-unseen-map", "test-unseen-object")
-
-
-def episodes(success_pattern, seeds=(1, 42, 12345)):
-    """Results for 4 episodes per split per seed; success_pattern(split_i, ep_i, seed) -> bool."""
-    out = []
-    for si, split in enumerate(SPLIT_FILES):
-        for seed in seeds:
-            for i in range(4):
-                ok = success_pattern(si, i, seed)
-                out.append({"episode_id": f"{split}-{i}", "split": split, "scene": f"s{i % 2}",
-                            "difficulty": "easy" if i < 2 else "hard", "seed": seed, "success": ok,
-                            "oracle_success": ok or i == 3, "ne": 5.0 if ok else 80.0 + i,
-                            "path_length": 150.0, "gt_length": 170.0 + 100 * i, "steps": 40,
-                            "termination": "success" if ok else "collision"})
-    return out
-
-
-def write_eval(run_dir, policy, results, with_metrics=True):
-    d = run_dir / "eval" / policy
-    d.mkdir(parents=True, exist_ok=True)
-    (d / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in results))
-    if with_metrics:
-        (d / "metrics.json").write_text(json.dumps(aggregate(results)))
-
-
-def write_stage(run_dir, stage, returns, events, pool=None):
-    d = run_dir / stage
-    d.mkdir(parents=True, exist_ok=True)
-    (d / "log.jsonl").write_text("".join(
-        json.dumps({"update": i, "stage": int(stage[-1]), "mean_return": r, "events": events}) + "\n"
-        for i, r in enumerate(returns)))
-    if pool is not None:
-        (d / "replay_pool.json").write_text(json.dumps({"entries": pool}))
+from report_runs import episodes, make_ablation_study, write_eval, write_stage
 
 
 @pytest.fixture
@@ -84,33 +49,15 @@ def test_main_report_without_any_eval_raises(tmp_path):
         report("main", [tmp_path / "empty"], tmp_path / "out")
 
 
-def make_ablation_study(root):
-    study = root / "abl"
-    variants = [
-        {"name": "id1", "label": "ID 1", "components": {"failure_replay": False, "reference_kl": False}},
-        {"name": "id2", "label": "ID 2", "components": {"failure_replay": True, "reference_kl": False}},
-        {"name": "id3", "label": "ID 3", "components": {"failure_replay": True, "reference_kl": True}},
-    ]
-    study.mkdir(parents=True)
-    (study / "study.json").write_text(json.dumps({"study": "ablations", "variants": variants}))
-    write_eval(study / "init", "init", episodes(lambda s, i, seed: i == 0))
-    # id1: successes on episodes 0, 1; id2: 0 and 2 -> on each split and seed S->S 1, S->F 1, F->S 1, F->F 1
-    write_eval(study / "id1", "final", episodes(lambda s, i, seed: i in (0, 1)))
-    write_eval(study / "id2", "final", episodes(lambda s, i, seed: i in (0, 2)))
-    write_eval(study / "id3", "final", episodes(lambda s, i, seed: True), with_metrics=False)
-    write_stage(study / "id1", "stage1", [0.0, 1.0], {"collision": 1})
-    write_stage(study / "id2", "stage1", [0.5], {"collision": 2, "stuck": 1}, pool=[
-        {"task_id": "t", "scene": "s0", "failure": "collision", "state": "active", "attempts": 0}])
-    return study
-
-
 def test_ablation_report_names_missing_variant(tmp_path):
     study = make_ablation_study(tmp_path)
     report("ablations", [study], tmp_path / "out", formats=["md"])
     md = (tmp_path / "out" / "ablations.md").read_text()
     assert f"ID 3 — missing: {study / 'id3' / 'eval' / 'final' / 'metrics.json'}" in md
     row = next(l for l in md.splitlines() if l.startswith("| ID 1 |")).split(" | ")
-    assert row[1:3] == ["×", "×"] and row[3] == "**50.00** (+25.00 ↑)"
+    assert row[1:3] == ["×", "×"] and row[3] == "**50.00** ± 0.00 (+25.00 ↑)"   # mean ± std (change)
+    assert row[6] == "**50.00** (+25.00 ↑) |"                                     # Avg.: no std
+    assert "- Full-split SR in %: mean ± population std over evaluation seeds 1, 42, 12345" in md
     row3 = next(l for l in md.splitlines() if l.startswith("| ID 3 |"))
     assert row3.count("–") == 4
     assert not (tmp_path / "out" / "ablations.tex").exists()
@@ -147,7 +94,7 @@ def test_sampling_report_names_fewer_seeds(tmp_path):
     report("sampling", [study], tmp_path / "out", formats=["md"])
     md = (tmp_path / "out" / "sampling.md").read_text()
     assert "Uniform Sampling — 2 of 3 seeds (missing seed 12345)" in md
-    assert "| Two-Stage Curriculum | **75.00** | **75.00** | **75.00** | **75.00** |" in md
+    assert "| Two-Stage Curriculum | **75.00** ± 0.00 | **75.00** ± 0.00 | **75.00** ± 0.00 | **75.00** |" in md
 
 
 def test_all_report_embeds_tables_and_figures(tmp_path, run_dir):
@@ -167,7 +114,7 @@ def test_all_report_embeds_tables_and_figures(tmp_path, run_dir):
         assert f"]({fig})" in text
         assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "**Comparison on the Test Seen set**" in text and "**Incremental ablation" in text
-    assert "| Seen | 25.00 | **50.00** |" in text
+    assert "| Seen | 25.00 ± 0.00 | **50.00** ± 0.00 |" in text
     assert "ID 3 — missing:" in text
     for name in ("main_seen", "ablations", "ablations_replay", "ppo"):
         assert (out / f"{name}.tex").is_file() and (out / f"{name}.csv").is_file()
@@ -202,3 +149,17 @@ def test_configured_seeds_flag_a_run_with_fewer(tmp_path):
     md = (tmp_path / "b" / "main_seen.md").read_text()
     assert "RecoverFly — 1 of 3 seeds (missing seed 42, 12345)" in md
     assert "| RecoverFly | **62.75** | **25.00** |" in md      # one seed: no ± shown
+
+
+def test_seed_on_part_of_the_split_is_named_not_averaged(tmp_path):
+    run = tmp_path / "run"
+    write_eval(run, "init", episodes(lambda s, i, seed: i == 0))
+    # final: seed 42 was interrupted after 1 of the 4 episodes of each split (a success)
+    partial = [r for r in episodes(lambda s, i, seed: i < 2)
+               if r["seed"] != 42 or r["episode_id"].endswith("-0")]
+    write_eval(run, "final", partial)
+    report("main", [run], tmp_path / "out", formats=["md"], seeds=[1, 42, 12345])
+    md = (tmp_path / "out" / "main_seen.md").read_text()
+    assert "RecoverFly — incomplete seed 42 (1 of 4 episodes) left out of the mean" in md
+    final = next(l for l in md.splitlines() if l.startswith("| RecoverFly |")).split(" | ")
+    assert final[2] == "**50.00** ± 0.00"       # seeds 1 and 12345; with seed 42's 100% it would be 66.67

@@ -1,5 +1,7 @@
 """Figure data helpers and non-empty PNG output."""
 
+import json
+
 import pytest
 
 from recoverfly.report import figures
@@ -54,3 +56,38 @@ def test_same_input_same_png(tmp_path):
 def test_manifest_without_counts_raises():
     with pytest.raises(KeyError):
         figures.train_scene_counts({"scenes": []})
+
+
+def test_rare_scenes_marked_by_the_curriculum_threshold(tmp_path):
+    assert figures.scene_rarity(MANIFEST, 100) == [("s0", 1545, False), ("s1", 40, True), ("s2", 40, True),
+                                                   ("s3", 17, True)]
+    assert not any(rare for *_, rare in figures.scene_rarity(MANIFEST, None))
+    marked = figures.scene_distribution_figure(MANIFEST, tmp_path / "marked.png", rare_threshold=100)
+    plain = figures.scene_distribution_figure(MANIFEST, tmp_path / "plain.png")
+    assert_png(marked)
+    assert marked.read_bytes() != plain.read_bytes()      # colours and legend
+
+
+def test_report_passes_rare_threshold_to_figure_9(tmp_path, monkeypatch):
+    from recoverfly.report.build import report
+
+    run = tmp_path / "run"
+    (run / "data").mkdir(parents=True)
+    (run / "data" / "manifest.json").write_text(json.dumps(MANIFEST))
+    (run / "eval" / "final").mkdir(parents=True)
+    (run / "eval" / "final" / "metrics.json").write_text(json.dumps({"seen": {}}))
+    seen = []
+    real = figures.scene_distribution_figure
+    monkeypatch.setattr(figures, "scene_distribution_figure",
+                        lambda m, path, rare_threshold=None: seen.append(rare_threshold) or real(m, path, rare_threshold))
+    report("all", [run], tmp_path / "a", formats=["md"], rare_threshold=5)
+    report("all", [run], tmp_path / "b", formats=["md"])
+    assert seen == [5, None]
+    assert "rare scenes not marked" in (tmp_path / "b" / "report.md").read_text()
+    assert "rare scenes not marked" not in (tmp_path / "a" / "report.md").read_text()
+
+
+def test_cold_start_segment_figure(tmp_path):
+    path = figures.failure_events_figure(LOG1 + LOG2, tmp_path / "cold.png", cold_start={"collision": 5, "away": 2})
+    assert_png(path)
+    assert path.read_bytes() != figures.failure_events_figure(LOG1 + LOG2, tmp_path / "plain.png").read_bytes()

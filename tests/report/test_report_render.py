@@ -8,7 +8,7 @@ from rich.console import Console
 
 from recoverfly.eval.transitions import transitions_from_counts
 from recoverfly.report.render import (
-    format_number, latex_escape, to_csv, to_latex, to_markdown, to_rich, write_table,
+    delta_text, format_number, latex_escape, terminal_parts, to_csv, to_latex, to_markdown, to_rich, write_table,
 )
 from recoverfly.report.tables import Entry, ablation_table, main_table, replay_table
 
@@ -75,13 +75,13 @@ def test_csv(table):
 
 
 def test_rich_styles(table):
-    rt = to_rich(table)
+    [rt] = terminal_parts(table, 260)       # wide enough: one table
     ne_cells = list(rt.columns[1]._cells)
     assert str(ne_cells[2]) == "54.96\n± 1.19"          # std below the mean, as in the paper
     assert ne_cells[2].spans == [] and ne_cells[2].style == "bold"
     assert ne_cells[1].style == "underline" and ne_cells[0].style == ""
     console = Console(record=True, width=260, color_system=None)
-    console.print(rt)
+    console.print(to_rich(table))
     text = console.export_text()
     assert "RecoverFly" in text and "54.96" in text and "± 1.19" in text and "missing: runs/x/eval/fixed" in text
 
@@ -96,16 +96,16 @@ def test_changes_in_each_format(helpers):
     md = to_markdown(t)
     row1 = md_row(md, "ID 1").split(" | ")
     assert row1[1] == "×"
-    assert row1[2] == "<u>48.17</u> (+0.21 ↑)"
-    assert row1[3] == "**42.90** (+5.32 ↑)"
-    assert row1[4] == "<u>56.44</u> (-0.16 ↓)"
-    assert md_row(md, "ID 2").split(" | ")[2] == "**56.21** (+8.25 ↑)"
+    assert row1[2] == "<u>48.17</u> ± 0.00 (+0.21 ↑)"
+    assert row1[3] == "**42.90** ± 0.00 (+5.32 ↑)"
+    assert row1[4] == "<u>56.44</u> ± 0.00 (-0.16 ↓)"
+    assert md_row(md, "ID 2").split(" | ")[2] == "**56.21** ± 0.00 (+8.25 ↑)"
     tex = to_latex(t)
-    assert r"\underline{48.17}\,$(+0.21\,\uparrow)$" in tex
-    assert r"\underline{56.44}\,$(-0.16\,\downarrow)$" in tex
+    assert r"\underline{48.17} $\pm$ 0.00\,$(+0.21\,\uparrow)$" in tex
+    assert r"\underline{56.44} $\pm$ 0.00\,$(-0.16\,\downarrow)$" in tex
     assert r"$\times$" in tex and r"$\checkmark$" in tex
     rows = list(csv.reader(io.StringIO(to_csv(t))))
-    assert "Success Rate (%) Seen change" in rows[0]
+    assert "Success Rate (%) Seen change" in rows[0] and "Success Rate (%) Seen std" in rows[0]
     rec = dict(zip(rows[0], rows[2]))
     assert float(rec["Success Rate (%) Seen"]) == 48.17
     assert float(rec["Success Rate (%) Seen change"]) == pytest.approx(0.21)
@@ -129,3 +129,60 @@ def test_helpers_and_files(tmp_path, table):
     assert [p.name for p in paths] == ["main_seen.md", "main_seen.tex", "main_seen.csv"]
     assert all(p.stat().st_size > 0 for p in paths)
     assert not list((tmp_path / "out").glob("*.tmp"))
+
+
+@pytest.fixture
+def wide_tables(helpers):
+    """Tables 1 and 4 with the widest real values: 100.00, 202.30 ± 11.79, long labels, changes."""
+    sm = helpers.split_metrics
+    main = main_table("seen", [
+        Entry("Expert (privileged)", {"seen": sm((0.32, 100.0, 100.0, 86.56), std=0.01)}, reference=True),
+        Entry("Random Action", {"seen": sm((202.3, 0.0, 0.0, 0.0), std=11.79)}, rule_before=True),
+        Entry("BC init (AerialVLA analogue)", {"seen": sm((129.47, 37.56, 38.5, 20.36), std=10.32)}),
+        Entry("RecoverFly", {"seen": sm((108.54, 43.66, 47.42, 26.44), std=7.54)}, rule_before=True),
+    ])
+    init = Entry("BC init (AerialVLA analogue)", helpers.sr_metrics(dict(zip(helpers.SPLITS, (37.56, 29.17, 35.42)))))
+    comps = {"failure_replay": True, "kl": True, "two_stage": True}
+    abl = ablation_table(init, [Entry("ID 4: + two-stage curriculum (RecoverFly)",
+                                      helpers.sr_metrics(dict(zip(helpers.SPLITS, (43.66, 35.42, 40.62)))),
+                                      components=comps)], list(comps))
+    return main, abl
+
+
+def shown_numbers(table):
+    """Every number of the table as displayed: value, '± std' and '(change)'."""
+    out = []
+    for row in table.rows:
+        for cell, c in zip(row.cells[1:], table.columns[1:]):
+            if isinstance(cell.value, (int, float)) and not isinstance(cell.value, bool):
+                out.append(format_number(cell.value, c.decimals, c.signed))
+            if cell.std is not None:
+                out.append(f"± {format_number(cell.std, c.decimals)}")
+            if cell.delta is not None:
+                out.append(delta_text(cell.delta, c.decimals))
+    return out
+
+
+@pytest.mark.parametrize("width", [80, 120])
+def test_terminal_rendering_fits_and_never_cuts_a_number(wide_tables, width):
+    for table in wide_tables:
+        console = Console(record=True, width=width, color_system=None)
+        console.print(to_rich(table))
+        text = console.export_text()
+        assert "…" not in text
+        assert all(len(line) <= width for line in text.splitlines())
+        for number in shown_numbers(table):
+            assert number in text, number
+        assert "100.00" in text or table.name == "ablations"
+        assert "ID 4: + two-stage" in text or table.name == "main_seen"
+
+
+def test_terminal_parts_split_by_group(wide_tables):
+    main, abl = wide_tables
+    parts = terminal_parts(main, 80)
+    assert [p.title for p in parts] == [f"Comparison on the Test Seen set — {g} ({i}/3)"
+                                       for i, g in enumerate(("Full", "Easy", "Hard"), start=1)]
+    assert all(p.columns[0].header == "Method" for p in parts)
+    assert parts[-1].caption and not parts[0].caption               # notes once, after the last part
+    assert len(terminal_parts(main, 200)) == 1
+    assert [p.title for p in terminal_parts(abl, 80)][0].startswith("Incremental ablation")

@@ -1,7 +1,12 @@
 """Table builders: values, ranking (NE lower is better, reference rows excluded), notes."""
 
-import pytest
+import re
+from pathlib import Path
 
+import pytest
+import yaml
+
+from recoverfly.config import PRESETS_DIR
 from recoverfly.eval.transitions import transitions_from_counts
 from recoverfly.report.tables import (
     Entry, ablation_table, main_table, ppo_table, replay_table, sampling_table,
@@ -135,7 +140,7 @@ def test_sampling_table_paper_table5(helpers):
     assert [r.cells[0].value for r in t.rows][0] == "BC init" and not t.rows[0].ranked
     assert [r.cells[col(t, "seen")].delta for r in t.rows] == [None, pytest.approx(0.71), pytest.approx(6.13),
                                                                pytest.approx(6.28)]
-    assert marks(t, "seen") == ["", "", "U", "B"] and "change vs BC init" in t.notes[0]
+    assert marks(t, "seen") == ["", "", "U", "B"] and "change vs BC init" in t.notes[1]
 
 
 def test_ppo_table_bolds_higher_per_row(helpers):
@@ -158,3 +163,90 @@ def test_replay_table_rows():
     assert t.rows[0].cells[col(t, "net")].value == 114
     assert t.rows[1].rule_before
     assert "All Splits — 2 baseline and 0 new episode results had no counterpart and were left out" in t.all_notes()
+
+
+# -- incomplete seeds -----------------------------------------------------------------------
+def per_seed_metrics(helpers, srs, ns, block_sr):
+    """One split whose seeds have full-split SR `srs[seed]` over `ns[seed]` episodes, while the
+    aggregated block (as metrics.json would hold it) says `block_sr`."""
+    m = helpers.split_metrics((50.0, block_sr, block_sr, block_sr))
+    for seed in m["per_seed"]:
+        for sub in ("full", "easy", "hard"):
+            m["per_seed"][seed][sub].update(SR=srs[seed], n=ns[seed])
+    return m
+
+
+def test_incomplete_seed_is_named_and_left_out_of_the_mean(helpers):
+    full = per_seed_metrics(helpers, {"1": 60.0, "42": 40.0, "12345": 50.0}, {"1": 71, "42": 71, "12345": 71}, 50.0)
+    part = per_seed_metrics(helpers, {"1": 60.0, "42": 0.0, "12345": 60.0}, {"1": 71, "42": 10, "12345": 71}, 40.0)
+    t = main_table("seen", [Entry("A", {"seen": full}), Entry("B", {"seen": part})])
+    b = t.rows[1].cells[col(t, "full.SR")]
+    assert (b.value, b.std) == (60.0, 0.0)           # seeds 1 and 12345 only, not the block's 40.0
+    assert b.bold                                    # and ranked on that mean
+    assert "B — incomplete seed 42 (10 of 71 episodes) left out of the mean" in t.all_notes()
+    assert not any(n.startswith("A —") for n in t.all_notes())
+    a = t.rows[0].cells[col(t, "full.SR")]
+    assert a.value == 50.0 and a.std == 0.0          # complete: metrics.json's own mean and std
+
+
+def test_incomplete_seeds_in_sr_tables(helpers):
+    def sr(values, ns, block_sr=99.0):
+        return {s: per_seed_metrics(helpers, dict(zip(helpers.SEEDS, values)), dict(zip(helpers.SEEDS, ns)), block_sr)
+                for s in helpers.SPLITS}
+
+    init = Entry("BC init", sr((30.0, 30.0, 30.0), (71, 71, 71), block_sr=30.0))
+    partial = Entry("ID 1", sr((40.0, 50.0, 90.0), (71, 71, 7)))
+    all_partial = Entry("ID 2", sr((90.0, 90.0, 90.0), (7, 7, 7)))
+    t = ablation_table(init, [partial, all_partial], [])
+    row = t.rows[1].cells[col(t, "seen")]
+    assert row.value == 45.0 and row.std == 5.0 and row.delta == 15.0
+    assert "ID 1 — incomplete seed 12345 (7 of 71 episodes) left out of the mean" in t.all_notes()
+    assert all(c.value is None for c in t.rows[2].cells[1:])     # nothing complete: nothing averaged
+    assert "incomplete seed 1 (7 of 71 episodes), 42 (7 of 71 episodes), 12345 (7 of 71 episodes)" in \
+        " ".join(t.all_notes())
+    p = ppo_table([init, partial])
+    assert p.rows[0].cells[2].value == 45.0 and "ID 1 — incomplete seed 12345" in " ".join(p.notes)
+
+
+# -- Table 4 headers from the preset's real component keys ----------------------------------------
+PAPER = Path("/work/shared/reference/recoverfly-paper.tex")
+PAPER_T4_COMPONENTS = ["Failure Replay", "KL Regularization", "Two-Stage Curriculum"]
+
+
+def paper_t4_components(tex: str) -> list[str]:
+    """The component headers (\\shortstack{A\\\\B}) of the table labelled tab:component_ablation."""
+    end = tex.index(r"\label{tab:component_ablation}")
+    table = tex[tex.rindex(r"\begin{table", 0, end):end]
+    return [" ".join(s.split(r"\\")) for s in re.findall(r"\\shortstack\{(.*?)\}", table)][:3]
+
+
+def test_ablation_headers_from_preset_match_paper(helpers):
+    spec = yaml.safe_load((PRESETS_DIR / "studies" / "ablations.yaml").read_text())
+    keys = list(spec["variants"][0]["components"])
+    assert all(list(v["components"]) == keys for v in spec["variants"])
+    variants = [Entry(v["label"], _sr(helpers, PAPER_T4["4"]), components=v["components"]) for v in spec["variants"]]
+    t = ablation_table(Entry("BC init", _sr(helpers, PAPER_T4["init"])), variants, keys)
+    assert [c.label for c in t.columns[1:1 + len(keys)]] == PAPER_T4_COMPONENTS
+    assert all(c.group == "Framework Components" for c in t.columns[1:1 + len(keys)])
+    if PAPER.is_file():   # the paper itself, where this checkout has it
+        assert paper_t4_components(PAPER.read_text()) == PAPER_T4_COMPONENTS
+
+
+def test_study_tables_show_std_and_seeds(helpers):
+    def with_std(values, std):
+        return {s: helpers.split_metrics((50.0, v, v, v), std=std) for s, v in zip(helpers.SPLITS, values)}
+
+    init = Entry("BC init", with_std((47.96, 37.58, 56.60), 1.5))
+    v = Entry("ID 1", with_std((48.17, 42.90, 56.44), 2.25))
+    t = ablation_table(init, [v], [])
+    cell = t.rows[1].cells[col(t, "seen")]
+    assert (cell.value, cell.std, round(cell.delta, 2)) == (48.17, 2.25, 0.21)
+    assert t.rows[0].cells[col(t, "seen")].std == 1.5
+    assert t.rows[1].cells[col(t, "avg")].std is None
+    assert "Full-split SR in %: mean ± population std over evaluation seeds 1, 42, 12345" in t.notes[0]
+    s = sampling_table([v], init=init)
+    assert s.rows[1].cells[col(s, "unseen-map")].std == 2.25 and "seeds 1, 42, 12345" in s.notes[0]
+    p = ppo_table([init, v])
+    assert p.rows[0].cells[2].std == 2.25 and "seeds 1, 42, 12345" in p.notes[-1]
+    one = ppo_table([Entry("one seed", helpers.sr_metrics(dict(zip(helpers.SPLITS, (1.0, 2.0, 3.0))), seeds=("1",)))])
+    assert one.rows[0].cells[1].std is None          # a single seed: no ± shown
