@@ -63,3 +63,34 @@ def test_pipeline_runs_skips_and_reruns_only_dependents(tmp_path):
     assert (study / "report" / "ppo.md").is_file()
     final = mtimes(run_dir)
     assert all(final[k] == again[k] for k in ("data/train.jsonl", "init/log.jsonl", "eval/init/episodes.jsonl"))
+
+
+def test_interrupted_pipeline_resumes_where_it_stopped(tmp_path, monkeypatch):
+    """Killed after stage 2's first epoch checkpoint: the re-run keeps the dataset, the initial
+    policy and stage 1, continues stage 2 from its checkpoint and finishes the chain."""
+    import recoverfly.rl.trainer as trainer
+
+    real = trainer.train_stage
+
+    def killed_in_stage2(cfg, stage, *args, **kwargs):
+        if stage == 2:
+            real(cfg, stage, *args, **{**kwargs, "stop_after": 1})
+            raise RuntimeError("killed")
+        return real(cfg, stage, *args, **kwargs)
+
+    run_dir = tmp_path / "run"
+    monkeypatch.setattr(trainer, "train_stage", killed_in_stage2)
+    res = pipeline(run_dir, "ppo.rollout_epochs=2")
+    assert res.exit_code != 0 and "killed" in str(res.exception)
+    assert (run_dir / "stage2" / "train_state.pt").is_file() and not (run_dir / "stage2" / "policy").exists()
+    before = mtimes(run_dir)
+    first_epoch = (run_dir / "stage2" / "log.jsonl").read_text().splitlines()
+    monkeypatch.setattr(trainer, "train_stage", real)
+    res = pipeline(run_dir, "ppo.rollout_epochs=2")
+    assert res.exit_code == 0, res.output
+    after = mtimes(run_dir)
+    for kept in ("data/train.jsonl", "init/log.jsonl", "stage1/log.jsonl", "stage1/train_meta.json"):
+        assert after[kept] == before[kept]
+    lines = (run_dir / "stage2" / "log.jsonl").read_text().splitlines()
+    assert len(first_epoch) == 1 and len(lines) == 2 and lines[0] == first_epoch[0]  # continued, not redone
+    assert (run_dir / "eval" / "final" / "metrics.json").is_file() and (run_dir / "report" / "report.md").is_file()
