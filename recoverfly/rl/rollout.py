@@ -19,6 +19,7 @@ final observation; terminal steps do not bootstrap.
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -129,7 +130,7 @@ class Collector:
         """Play complete episodes until >= min_transitions steps (then finish those in flight)."""
         if self._running:
             raise RuntimeError("episodes from collect_steps are in flight: finish the stage in steps mode")
-        steps = {"n": 0}
+        steps = {"n": 0, "rounds": 0}
 
         def gated() -> tuple[EpisodeRecord, bool] | None:
             return next_task() if steps["n"] < min_transitions else None
@@ -209,7 +210,7 @@ class Collector:
             self.timings["policy_s"] += t1 - t0
             self.timings["env_s"] += time.perf_counter() - t1
             steps["n"] += len(slots)
-            steps["rounds"] = steps.get("rounds", 0) + 1
+            steps["rounds"] += 1
             for slot in slots:
                 info, flight = infos[slot], self._flights[slot]
                 if info.get("restarted") and "episode" not in info:
@@ -283,21 +284,19 @@ class Collector:
         return torch.cat(advs).float(), torch.cat(rets).float()
 
 
+def sorted_counts(values) -> dict[str, int]:
+    """How often each value occurs, keys sorted (the log's count fields)."""
+    return dict(sorted(Counter(values).items()))
+
+
 def event_counts(outcomes: list[EpisodeOutcome]) -> dict[str, int]:
     """How the epoch's finished episodes ended."""
-    counts: dict[str, int] = {}
-    for o in outcomes:
-        counts[o.termination] = counts.get(o.termination, 0) + 1
-    return dict(sorted(counts.items()))
+    return sorted_counts(o.termination for o in outcomes)
 
 
 def step_event_counts(transitions: list[Transition]) -> dict[str, int]:
     """Every event raised on a step of the epoch, including those that did not end the episode."""
-    counts: dict[str, int] = {}
-    for t in transitions:
-        if t.event:
-            counts[t.event] = counts.get(t.event, 0) + 1
-    return dict(sorted(counts.items()))
+    return sorted_counts(t.event for t in transitions if t.event)
 
 
 def mean_or_zero(values) -> float:

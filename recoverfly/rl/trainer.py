@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,7 @@ from recoverfly.progress import Bars
 from recoverfly.rl.distributed import init_distributed
 from recoverfly.io import write_json
 from recoverfly.rl.loop import LOG_FILE, STATE_FILE, TrainLoop, configure_torch, seed_everything, state_meta
-from recoverfly.rl.rollout import Collector, event_counts, mean_or_zero, step_event_counts
+from recoverfly.rl.rollout import Collector, event_counts, mean_or_zero, sorted_counts, step_event_counts
 
 POLICY_DIR = "policy"
 META_FILE = "train_meta.json"
@@ -241,8 +242,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
             if len(extra["ranks"]) != dist.world_size:
                 raise UserError(f"{out}: the interrupted stage-{stage} run used {len(extra['ranks'])} ranks; "
                                 f"resume it with the same number (now {dist.world_size})")
-            # a run that used its budget was complete but for the final save: nothing left to play
-            start_epoch = cfg.ppo.rollout_epochs if extra.get("finished") else extra["epoch"]
+            start_epoch = extra["epoch"]  # a run its budget ended plays an empty epoch, then finishes
             mine = extra["ranks"][dist.rank]  # each rank continues its own streams
             source.load_state_dict(mine["source"])
             pool = FailurePool.from_json(extra["pool"], max_attempts=cfg.replay.max_attempts)
@@ -280,16 +280,14 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
                     **metrics, **lrs,
                 }
                 loop.log(record)
-                finished = all(dist.gather(source.exhausted))  # the fresh-task budget of this stage is used
                 ranks = dist.gather({"source": source.state_dict(), "torch_gen": torch_gen.get_state(),
                                      "collector": collector.state_dict()})
-                loop.save_state({"epoch": epoch + 1, "meta": meta, "pool": pool.to_json(), "ranks": ranks,
-                                 "finished": finished})
+                loop.save_state({"epoch": epoch + 1, "meta": meta, "pool": pool.to_json(), "ranks": ranks})
                 bars.advance(bar, info=f"SR {100 * record['success_rate']:.0f}%  return {record['mean_return']:+.2f}  "
                                        f"kl_ref {record['kl_ref']:.4f}  pool {record['replay']}")
                 if stop_after is not None and epoch + 1 >= stop_after and epoch + 1 < cfg.ppo.rollout_epochs:
                     return out
-                if finished:
+                if all(dist.gather(source.exhausted)):  # the fresh-task budget of this stage is used
                     break
     finally:
         collector.close()
@@ -356,16 +354,9 @@ def _even_out(rollout, dist) -> None:
 
 
 def _sum_counts(parts: list[dict[str, int]]) -> dict[str, int]:
-    total: dict[str, int] = {}
-    for part in parts:
-        for key, n in part.items():
-            total[key] = total.get(key, 0) + n
-    return dict(sorted(total.items()))
+    return dict(sorted(sum(map(Counter, parts), Counter()).items()))
 
 
 def _scene_mix(outcomes) -> dict[str, int]:
-    mix: dict[str, int] = {}
-    for o in outcomes:
-        mix[o.scene] = mix.get(o.scene, 0) + 1
-    return dict(sorted(mix.items()))
+    return sorted_counts(o.scene for o in outcomes)
 

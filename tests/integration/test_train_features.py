@@ -16,27 +16,13 @@ import torch
 from typer.testing import CliRunner
 
 from recoverfly.cli import app
-from recoverfly.config import load_config
 from recoverfly.rl.loop import TrainingDiverged
 from recoverfly.rl.trainer import train_stage
+from test_trainer import cfg_with, log_lines, strip_timing
 
-TIMING_KEYS = {"rollout_s", "update_s"}  # wall times: the only fields that differ between equal runs
 HEALTH_KEYS = {"approx_kl", "clip_frac", "ratio_min", "ratio_max", "kl_ref", "entropy", "explained_variance",
                "value_loss", "grad_norm", "lr_policy", "lr_value"}
 runner = CliRunner()
-
-
-def log_lines(stage_dir: Path) -> list[dict]:
-    return [json.loads(line) for line in (Path(stage_dir) / "log.jsonl").read_text().splitlines()]
-
-
-def strip_timing(lines: list[dict]) -> list[dict]:
-    return [{k: v for k, v in rec.items() if k not in TIMING_KEYS} for rec in lines]
-
-
-def cfg_with(tiny_run, *extra):
-    overrides, _ = tiny_run
-    return load_config("tiny", [*overrides, *extra])
 
 
 def sets(overrides) -> list[str]:

@@ -23,6 +23,11 @@ def log_lines(stage_dir: Path) -> list[dict]:
     return [json.loads(line) for line in (stage_dir / "log.jsonl").read_text().splitlines()]
 
 
+def strip_timing(lines: list[dict]) -> list[dict]:
+    """Log records without their wall times: the only fields that differ between equal runs."""
+    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in lines]
+
+
 def cfg_with(tiny_run, *extra):
     overrides, _ = tiny_run
     return load_config("tiny", [*overrides, *extra])
@@ -73,8 +78,7 @@ def test_resume_equals_uninterrupted_run(tiny_run, tmp_path):
     with pytest.raises(UserError, match="--resume"):
         train_stage(cfg, 1, out=cut, progress=False)
     train_stage(cfg, 1, out=cut, progress=False, resume=True)
-    strip = lambda lines: [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in lines]
-    assert strip(log_lines(full)) == strip(log_lines(cut))
+    assert strip_timing(log_lines(full)) == strip_timing(log_lines(cut))
     a, b = _weights(full), _weights(cut)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert json.loads((full / "replay_pool.json").read_text()) == json.loads((cut / "replay_pool.json").read_text())

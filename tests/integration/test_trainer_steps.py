@@ -10,37 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from recoverfly.config import load_config
 from recoverfly.rl.trainer import train_stage
+from test_trainer import _weights, cfg_with, log_lines, strip_timing
 
-TIMING_KEYS = {"rollout_s", "update_s"}
 STEPS = ["ppo.rollout=steps", "ppo.num_envs=2", "ppo.global_batch=8", "ppo.minibatch=4", "ppo.fresh_fraction=null"]
 
 
-def log_lines(stage_dir: Path) -> list[dict]:
-    return [json.loads(line) for line in (stage_dir / "log.jsonl").read_text().splitlines()]
-
-
-def strip(lines):
-    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in lines]
-
-
-def cfg_with(tiny_run, *extra):
-    overrides, _ = tiny_run
-    return load_config("tiny", [*overrides, *extra])
-
-
-def _weights(stage_dir: Path) -> dict[str, torch.Tensor]:
-    from safetensors.torch import load_file
-
-    out = {}
-    for f in sorted((stage_dir / "policy").glob("*.safetensors")):
-        out.update({f"{f.name}:{k}": v for k, v in load_file(f).items()})
-    return out
-
-
 def _assert_same_run(a: Path, b: Path) -> None:
-    assert strip(log_lines(a)) == strip(log_lines(b))
+    assert strip_timing(log_lines(a)) == strip_timing(log_lines(b))
     wa, wb = _weights(a), _weights(b)
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
     assert json.loads((a / "replay_pool.json").read_text()) == json.loads((b / "replay_pool.json").read_text())
@@ -109,7 +86,7 @@ def test_resume_after_the_budget_ended_the_stage(tiny_run, tmp_path):
     assert n < 5  # the budget ended the stage
     cut = train_stage(cfg, 1, out=tmp_path / "cut", progress=False, stop_after=n)
     assert not (cut / "policy").exists()
-    assert torch.load(cut / "train_state.pt", weights_only=False)["extra"]["finished"]
+    assert torch.load(cut / "train_state.pt", weights_only=False)["extra"]["epoch"] == n  # the last epoch saved
     train_stage(cfg, 1, out=cut, progress=False, resume=True)
     _assert_same_run(full, cut)
 
