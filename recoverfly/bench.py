@@ -56,6 +56,7 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     from recoverfly.policy.model import enable_lora
     from recoverfly.rl.bc import build_initial_policy
     from recoverfly.rl.loop import TrainLoop, configure_torch
+    from recoverfly.rl.optim import split_params
     from recoverfly.rl.ppo import ppo_update
     from recoverfly.rl.rollout import Collector
     from recoverfly.rl.trainer import reference_fn
@@ -83,11 +84,8 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     reference = reference_fn(policy, cfg)
     gen = torch.Generator().manual_seed(0)
     collector = Collector(policy, factory, cfg.ppo.num_envs, cfg.ppo.temperature, gen)
-    value = list(policy.value_head.parameters())
-    value_ids = {id(p) for p in value}
-    params = [p for p in policy.parameters() if p.requires_grad and id(p) not in value_ids]
     with tempfile.TemporaryDirectory() as tmp:
-        loop = TrainLoop(policy, Path(tmp), {"policy": params, "value": value},
+        loop = TrainLoop(policy, Path(tmp), split_params(policy),
                          {"policy": cfg.ppo.policy_lr, "value": cfg.ppo.value_lr}, 0.0, cfg.ppo.grad_clip, 0, epochs, 1.0)
         roll_s = update_s = 0.0
         steps = tokens = 0

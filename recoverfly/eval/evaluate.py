@@ -63,23 +63,22 @@ def _read_done(path: Path) -> list[dict]:
     return done
 
 
+def _resolved(policy: str) -> str:
+    """A checkpoint directory by its resolved path; a baseline name (or a path not there) as is."""
+    return str(Path(policy).resolve()) if policy not in BASELINES and Path(policy).exists() else policy
+
+
 def policy_key(policy: str | None, agent: Agent) -> str:
     """How eval_meta.json names the policy: a baseline by name, a checkpoint directory by its
     resolved path, so `--out /tmp/x` and, from /tmp, `--out x` are the same evaluation."""
-    if not policy:
-        return agent.name
-    if policy not in BASELINES and Path(policy).exists():
-        return str(Path(policy).resolve())
-    return str(policy)
+    return _resolved(str(policy)) if policy else agent.name
 
 
 def _same_meta(old: dict, meta: dict) -> bool:
     """Equal, or equal once a relative policy path that an older version stored is resolved
     (from the current directory), so existing evaluations are not played again."""
     policy = old.get("policy")
-    if old == meta or not isinstance(policy, str) or policy in BASELINES or Path(policy).is_absolute():
-        return old == meta
-    return Path(policy).exists() and {**old, "policy": str(Path(policy).resolve())} == meta
+    return old == meta or (isinstance(policy, str) and {**old, "policy": _resolved(policy)} == meta)
 
 
 def _check_meta(out_dir: Path, meta: dict) -> None:

@@ -91,6 +91,20 @@ def mean_std(values: Iterable[float | None]) -> tuple[float | None, float | None
     return mean, math.sqrt(sum((v - mean) ** 2 for v in vals) / len(vals))
 
 
+def over_seeds(per_seed: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Each subset's mean and population std over the seeds that have episodes, and the total
+    n: how metrics.json (and a report that leaves a seed out) averages over seeds."""
+    out: dict[str, dict[str, Any]] = {}
+    for subset in SUBSETS:
+        blocks = [v.get(subset, {}) for v in per_seed.values()]
+        block: dict[str, Any] = {}
+        for key in METRIC_KEYS:
+            block[key], block[f"{key}_std"] = mean_std(b.get(key) for b in blocks if (b.get("n") or 0) > 0)
+        block["n"] = sum(int(b.get("n") or 0) for b in blocks)
+        out[subset] = block
+    return out
+
+
 def aggregate(
     results: Sequence[Mapping[str, Any]],
     seeds: Sequence[int] | None = None,
@@ -116,16 +130,7 @@ def aggregate(
             str(seed): split_metrics([r for r in rows if int(r["seed"]) == seed], success_radius)
             for seed in seed_list
         }
-        entry: dict[str, Any] = {}
-        for subset in SUBSETS:
-            block: dict[str, Any] = {}
-            for key in METRIC_KEYS:
-                mean, std = mean_std(
-                    per_seed[s][subset][key] for s in per_seed if per_seed[s][subset]["n"] > 0
-                )
-                block[key], block[f"{key}_std"] = mean, std
-            block["n"] = sum(per_seed[s][subset]["n"] for s in per_seed)
-            entry[subset] = block
+        entry: dict[str, Any] = over_seeds(per_seed)
         entry["per_seed"] = per_seed
         terminations: dict[str, int] = {}
         for r in rows:

@@ -187,7 +187,7 @@ def _episodes_or_note(path: Path, notes: list[str]) -> list[dict] | None:
     return None
 
 
-NOT_TRAINED = ("expert", "random", "fixed", "init")  # evaluations with no training run behind them
+NOT_TRAINED = POLICY_ORDER[:-1]  # evaluations with no training run behind them (all but "final")
 
 
 @dataclass(frozen=True)
@@ -255,12 +255,13 @@ def replay_section(run_dirs: Sequence[Path], fig_dir: Path | None = None) -> Sec
     return section
 
 
-def _cold_start(run_dir: Path, section: Section) -> dict[str, int] | None:
-    """The failures that seeded stage 1's replay pool (see figures.cold_start_failures)."""
+def _cold_start(run_dir: Path, stage1_log: list[dict] | None, section: Section) -> dict[str, int] | None:
+    """The failures that seeded stage 1's replay pool (see figures.cold_start_failures), from
+    stage 1's log records (already read) and its pool file."""
     log, pool = run_dir / "stage1" / "log.jsonl", run_dir / "stage1" / "replay_pool.json"
-    if not (log.is_file() and pool.is_file()):
+    if stage1_log is None or not pool.is_file():
         return None
-    cold = figures.cold_start_failures(read_jsonl(log), _read_json(pool))
+    cold = figures.cold_start_failures(stage1_log, _read_json(pool))
     if cold is None:
         section.notes.append(f"cold-start failures not shown: {log} lacks the first update's pool counts")
     return cold
@@ -273,8 +274,9 @@ def _replay_figures(run_dir: Path, fig_dir: Path, section: Section) -> None:
     if not logs:
         section.notes += [f"missing: {p}" for p in missing]
     else:
+        stage1 = None if run_dir / STAGES[0] / "log.jsonl" in missing else logs[0]
         section.figures.append(figures.failure_events_figure(
-            [r for stage in logs for r in stage], fig_dir / "failure_events.png", _cold_start(run_dir, section)))
+            [r for stage in logs for r in stage], fig_dir / "failure_events.png", _cold_start(run_dir, stage1, section)))
     pools = [run_dir / s / "replay_pool.json" for s in reversed(STAGES) if (run_dir / s / "replay_pool.json").is_file()]
     if pools:
         section.figures.append(figures.replay_states_figure(_read_json(pools[0]), fig_dir / "replay_pool.png"))

@@ -7,6 +7,8 @@ path; the small `*_counts` helpers hold the data logic so it can be tested witho
 
 from __future__ import annotations
 
+from collections import Counter
+
 import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -32,11 +34,12 @@ def _save(fig: Figure, path: Path) -> Path:
 
 
 def _bars(labels: Sequence[str], values: Sequence[float], title: str, ylabel: str,
-          colours: Sequence[str] | None = None, rotate: bool = False) -> Figure:
+          colours: Sequence[str] | None = None, rotate: bool = False, bar_labels: bool = True) -> Figure:
     fig = Figure(figsize=(max(4.0, 0.45 * len(labels) + 2.0), 3.4), layout="constrained")
     ax = fig.add_subplot()
     bars = ax.bar(range(len(labels)), values, color=colours or _COLOURS[0])
-    ax.bar_label(bars, labels=[f"{v:g}" for v in values], fontsize=8)
+    if bar_labels:
+        ax.bar_label(bars, labels=[f"{v:g}" for v in values], fontsize=8)
     ax.set_xticks(range(len(labels)), labels, rotation=60 if rotate else 0,
                   ha="right" if rotate else "center", fontsize=8)
     ax.set_title(title, fontsize=10)
@@ -77,10 +80,7 @@ def cold_start_failures(stage1_log: Sequence[Mapping[str, Any]], stage1_pool: Ma
     failed_replays = replays - round(float(rec["replay_success_rate"]) * replays)
     fresh_failures = sum(failure_event_counts([rec]).values()) - failed_replays
     seeded = max(0, sum(int(v) for v in rec["replay"].values()) - fresh_failures)
-    counts: dict[str, int] = {}
-    for entry in list(stage1_pool.get("entries", []))[:seeded]:
-        counts[str(entry["failure"])] = counts.get(str(entry["failure"]), 0) + 1
-    return counts
+    return dict(Counter(str(e["failure"]) for e in list(stage1_pool.get("entries", []))[:seeded]))
 
 
 def failure_events_figure(log_records: Iterable[Mapping[str, Any]], path: Path,
@@ -99,10 +99,8 @@ def failure_events_figure(log_records: Iterable[Mapping[str, Any]], path: Path,
     if not cold:
         return _save(_bars(labels, logged, title, "events", _COLOURS[: len(labels)]), path)
     fig = _bars(labels, logged, f"{title}\n(incl. {sum(seeded)} cold-start failures that seeded the pool)",
-                "events", _COLOURS[0])
+                "events", _COLOURS[0], bar_labels=False)  # per segment: its count inside, the total on top
     ax = fig.axes[0]
-    for text in list(ax.texts):  # per segment: its count inside, the bar's total on top
-        text.remove()
     bottom = ax.containers[0]
     bottom.set_label("training rollouts (stage logs)")
     top = ax.bar(range(len(labels)), seeded, bottom=logged, color=_COLOURS[1], label="cold start (from pool)")

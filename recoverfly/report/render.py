@@ -261,13 +261,7 @@ def _widened(widths: list[int], heads: dict[int, str]) -> list[int]:
 
 def _units(table: Table) -> list[tuple[str, list[int]]]:
     """The columns after the label column, as runs of one group: (group label, column indices)."""
-    units: list[tuple[str, list[int]]] = []
-    for j, c in enumerate(table.columns[1:], start=1):
-        if units and units[-1][0] == c.group:
-            units[-1][1].append(j)
-        else:
-            units.append((c.group, [j]))
-    return units
+    return [(g, list(range(max(start, 1), start + span))) for g, start, span in table.groups() if start + span > 1]
 
 
 def _fits(widths: list[int], cols: list[int], label_min: int, max_width: int) -> bool:
@@ -317,7 +311,7 @@ def terminal_parts(table: Table, max_width: int) -> list[RichTable]:
         cols = [0, *cols]
         groups = len({table.columns[j].group for j in cols[1:]}) > 1
         title = f"{table.title} — {group} ({i + 1}/{len(parts)})" if len(parts) > 1 and group else table.title
-        part_widths = _widened(widths, _heads(table, cols, groups)) if groups else widths
+        part_widths = _widened(widths, _heads(table, cols, groups))
         room = max_width - 4 - sum(part_widths[j] + 3 for j in cols[1:])
         out.append(_rich_part(table, body, part_widths, cols, title, groups,
                               max(label_min, min(label_full, room)), caption=i == len(parts) - 1))

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, Literal, Mapping, Sequence
 
-from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, METRIC_KEYS, SUBSETS, mean_std
+from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, over_seeds
 
 Better = Literal["higher", "lower"]
 SPLIT_LABELS = {"seen": "Seen", "unseen-map": "Unseen Map", "unseen-object": "Unseen Object"}
@@ -119,13 +119,18 @@ def _n(seed_block: Mapping[str, Any], subset: str = "full") -> int:
     return int(seed_block.get(subset, {}).get("n", 0) or 0)
 
 
+def seed_order(seed: str) -> tuple[int, str]:
+    """Seeds as numbers sort: shorter first, then by digits ("42" before "12345")."""
+    return len(seed), seed
+
+
 def expected_seeds(entries: Sequence[Entry], split: str) -> list[str]:
     """Every seed any entry evaluated on `split`: the set a complete row must cover."""
     seeds: set[str] = set()
     for e in entries:
         if e.metrics and split in e.metrics:
             seeds.update(e.metrics[split].get("per_seed", {}).keys())
-    return sorted(seeds, key=lambda s: (len(s), s))
+    return sorted(seeds, key=seed_order)
 
 
 def expected_episodes(entries: Sequence[Entry], split: str) -> int:
@@ -176,14 +181,7 @@ def _reaveraged(block: Mapping[str, Any], drop: Sequence[str]) -> dict[str, Any]
     """The split's block averaged again without the seeds in `drop` (mean and population std
     of the per-seed values, as metrics.json does)."""
     per_seed = {s: v for s, v in block.get("per_seed", {}).items() if s not in drop}
-    out: dict[str, Any] = {"per_seed": per_seed}
-    for subset in SUBSETS:
-        kept = [v[subset] for v in per_seed.values() if _n(v, subset) > 0]
-        sub: dict[str, Any] = {"n": sum(_n(v, subset) for v in per_seed.values())}
-        for key in METRIC_KEYS:
-            sub[key], sub[f"{key}_std"] = mean_std(k.get(key) for k in kept)
-        out[subset] = sub
-    return out
+    return {**over_seeds(per_seed), "per_seed": per_seed}
 
 
 def _split_state(entry: Entry, split: str, ref: SplitRef) -> tuple[Mapping | None, str | None]:
@@ -205,7 +203,7 @@ def _seed_count(block: Mapping[str, Any] | None) -> int:
 
 def _seeds_text(refs: Sequence[SplitRef]) -> str:
     seeds = {s for r in refs for s in r.seeds}
-    return ", ".join(sorted(seeds, key=lambda s: (len(s), s))) or "none"
+    return ", ".join(sorted(seeds, key=seed_order)) or "none"
 
 
 def main_table(split: str, entries: Sequence[Entry], seeds: Sequence[str] | None = None) -> Table:

@@ -21,6 +21,7 @@ from recoverfly.errors import UserError
 from recoverfly.progress import Bars
 from recoverfly.io import write_json
 from recoverfly.rl.loop import STATE_FILE, TrainLoop, configure_torch, seed_everything, state_meta
+from recoverfly.rl.optim import split_params
 from recoverfly.rl.rollout import policy_obs
 
 DIRECTION_PHRASES = ("straight ahead", "forward-right", "to your right", "to your right rear",
@@ -161,9 +162,7 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
         if not fit:
             raise UserError("no expert demonstrations to clone: the train split is empty")
         steps_per_epoch = math.ceil(len(fit) / cfg.bc.batch_size)
-        value_ids = {id(p) for p in policy.value_head.parameters()}
-        params = [p for p in policy.parameters() if p.requires_grad and id(p) not in value_ids]
-        loop = TrainLoop(policy, out, {"policy": params, "value": []}, {"policy": cfg.bc.lr, "value": 0.0},
+        loop = TrainLoop(policy, out, {"policy": split_params(policy)["policy"], "value": []}, {"policy": cfg.bc.lr, "value": 0.0},
                          cfg.bc.weight_decay, cfg.bc.grad_clip, cfg.bc.warmup_steps,
                          cfg.bc.epochs * steps_per_epoch, cfg.bc.schedule_decay,
                          tensorboard=cfg.run.tensorboard)

@@ -19,6 +19,14 @@ from recoverfly.errors import UserError
 GROUPS = ("policy", "value")
 
 
+def split_params(model: torch.nn.Module) -> dict[str, list[torch.nn.Parameter]]:
+    """``{"policy": trainable parameters outside the value head, "value": the value head's}``,
+    in the model's parameter order: the two groups `build_optimizer` takes."""
+    value = list(model.value_head.parameters())
+    value_ids = {id(p) for p in value}
+    return {"policy": [p for p in model.parameters() if p.requires_grad and id(p) not in value_ids], "value": value}
+
+
 class NonFiniteError(UserError):
     """The loss or the gradient norm is NaN/Inf: training diverged."""
 

@@ -178,6 +178,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     from recoverfly.data.prepare import load_dataset
     from recoverfly.policy.checkpoint import load_policy, save_policy
     from recoverfly.policy.model import enable_lora, merge_lora
+    from recoverfly.rl.optim import split_params
     from recoverfly.rl.ppo import ppo_update
     from recoverfly.rl.replay import FailurePool
     from recoverfly.sim.vector import VectorEnv
@@ -210,10 +211,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
             p.requires_grad_(True)
     seed = base_seed + dist.rank  # each rank collects its own rollouts
     reference = reference_fn(policy, cfg)
-    value_params = list(policy.value_head.parameters())
-    value_ids = {id(p) for p in value_params}
-    policy_params = [p for p in policy.parameters() if p.requires_grad and id(p) not in value_ids]
-    loop = TrainLoop(policy, out, {"policy": policy_params, "value": value_params},
+    loop = TrainLoop(policy, out, split_params(policy),
                      {"policy": cfg.ppo.policy_lr, "value": cfg.ppo.value_lr}, cfg.ppo.weight_decay,
                      cfg.ppo.grad_clip, cfg.ppo.warmup_steps, cfg.ppo.rollout_epochs, cfg.ppo.schedule_decay, dist,
                      tensorboard=cfg.run.tensorboard)
@@ -225,7 +223,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     rng = np.random.default_rng(seed)
     source = TaskSource(cfg, episodes, make_sampler_for(cfg, sampler_name, train_eps), pool, rng,
                         fresh_cap=_fresh_cap(cfg, len(train_eps), dist.world_size), rank=dist.rank,
-                        world_size=dist.world_size, sampler_rng=np.random.default_rng(base_seed) if dist.enabled else rng)
+                        world_size=dist.world_size, sampler_rng=np.random.default_rng(base_seed) if dist.enabled else None)
     torch_gen = torch.Generator().manual_seed(seed)
     factory = venv_factory or (lambda num_envs, episode_source: VectorEnv(
         cfg, num_envs=num_envs, num_workers=cfg.run.num_workers, episode_source=episode_source))
@@ -273,7 +271,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
                     "replay_success_rate": mean_or_zero(o.success for o in outcomes if o.replay),
                     "replay_share": mean_or_zero(o.replay for o in outcomes),
                     "events": event_counts(outcomes), "step_events": step_events, "invalid_actions": rollout.invalid_actions,
-                    "replay": pool.counts(), "scene_mix": _scene_mix(outcomes),
+                    "replay": pool.counts(), "scene_mix": sorted_counts(o.scene for o in outcomes),
                     "fresh_tasks": source.fresh, "replayed_tasks": source.replays,
                     "budget_share": (source.fresh + source.replays) * dist.world_size / max(1, len(train_eps)),
                     "rollout_s": round(t_roll, 3), "update_s": round(time.perf_counter() - t0 - t_roll, 3),
@@ -355,8 +353,4 @@ def _even_out(rollout, dist) -> None:
 
 def _sum_counts(parts: list[dict[str, int]]) -> dict[str, int]:
     return dict(sorted(sum(map(Counter, parts), Counter()).items()))
-
-
-def _scene_mix(outcomes) -> dict[str, int]:
-    return sorted_counts(o.scene for o in outcomes)
 
