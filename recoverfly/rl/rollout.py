@@ -99,7 +99,6 @@ class Collector:
         self._slot_task: dict[int, tuple[EpisodeRecord, bool] | None] = {}
         self._obs: list[dict | None] = [None] * num_envs
         self._flights: dict[int, _Flight] = {}
-        self._running = False  # episodes are in flight from an earlier `collect_steps`
         self.timings = {"env_s": 0.0, "policy_s": 0.0}  # cumulative wall time, for `bench train`
 
     def _source(self, slot: int) -> EpisodeRecord | None:
@@ -128,7 +127,7 @@ class Collector:
 
     def collect(self, next_task: TaskDraw, min_transitions: int, gamma: float, lam: float) -> Rollout:
         """Play complete episodes until >= min_transitions steps (then finish those in flight)."""
-        if self._running:
+        if self._flights:
             raise RuntimeError("episodes from collect_steps are in flight: finish the stage in steps mode")
         steps = {"n": 0, "rounds": 0}
 
@@ -140,11 +139,10 @@ class Collector:
 
     def collect_steps(self, next_task: TaskDraw, steps_per_slot: int, gamma: float, lam: float) -> Rollout:
         """Step every slot `steps_per_slot` times (idle slots: none), cutting running episodes."""
-        if self._running:
+        if self._flights:  # episodes in flight from the last epoch go on
             self._next_task = next_task
         else:
             self._start(next_task)
-            self._running = True
         steps = {"n": 0, "rounds": 0}
 
         def more() -> bool:
@@ -155,19 +153,17 @@ class Collector:
     # -- resume ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
         """The running episodes (task, replay flag, actions so far, return so far) by slot."""
-        return {"running": self._running,
-                "flights": {s: {"task_id": f.task.id, "replay": f.replay, "actions": list(f.actions), "ret": f.ret}
+        return {"flights": {s: {"task_id": f.task.id, "replay": f.replay, "actions": list(f.actions), "ret": f.ret}
                             for s, f in sorted(self._flights.items())}}
 
     def load_state_dict(self, state: dict | None, tasks: dict[str, EpisodeRecord]) -> None:
         """Restore the running episodes of `state_dict()` (re-played in the sim)."""
-        if not state or not state["running"]:
+        if not state or not state["flights"]:
             return
         self._flights = {int(s): _Flight(tasks[f["task_id"]], f["replay"], list(f["actions"]), f["ret"])
                          for s, f in state["flights"].items()}
         self._slot_task = {s: (f.task, f.replay) for s, f in self._flights.items()}
         self._obs = self.venv().restore({s: (f.task, f.actions) for s, f in self._flights.items()})
-        self._running = True
 
     # -- the loop -------------------------------------------------------------------------
     def _start(self, next_task: TaskDraw) -> None:
@@ -243,8 +239,6 @@ class Collector:
                 flight.traj[-1].cut = True
                 segments.append((flight.traj, policy_obs(self._obs[slot])))
                 flight.traj = []
-        if not self._flights:
-            self._running = False
         self._bootstrap(segments)
         for traj, _ in segments:
             rollout.transitions.extend(traj)

@@ -73,7 +73,7 @@ def test_steps_resume_mid_episode_equals_uninterrupted_run(tiny_run, tmp_path):
     cut = train_stage(cfg, 1, out=tmp_path / "cut", progress=False, stop_after=1)
     state = torch.load(cut / "train_state.pt", weights_only=False)
     running = state["extra"]["ranks"][0]["collector"]
-    assert running["running"] and running["flights"]  # the cut fell inside episodes
+    assert running["flights"]  # the cut fell inside episodes
     train_stage(cfg, 1, out=cut, progress=False, resume=True)
     _assert_same_run(full, cut)
 
