@@ -12,6 +12,7 @@ start policy, so the adapter-disabled model *is* the reference and the KL is 0 a
 from __future__ import annotations
 
 import copy
+import shutil
 import time
 from collections import Counter
 from pathlib import Path
@@ -28,6 +29,7 @@ from recoverfly.rl.loop import LOG_FILE, STATE_FILE, TrainLoop, configure_torch,
 from recoverfly.rl.rollout import Collector, event_counts, mean_or_zero, sorted_counts, step_event_counts
 
 POLICY_DIR = "policy"
+CHECKPOINT_DIR = "checkpoint"  # the policy after the last saved epoch of a stage still running
 META_FILE = "train_meta.json"
 POOL_FILE = "replay_pool.json"
 
@@ -194,6 +196,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     if restart_stale and state_meta(out) not in (None, meta):
         for name in (STATE_FILE, LOG_FILE, POOL_FILE, META_FILE):
             (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / CHECKPOINT_DIR, ignore_errors=True)
     dist = init_distributed(cfg.run.device)
     configure_torch(cfg.run.threads)
     out.mkdir(parents=True, exist_ok=True)
@@ -280,6 +283,9 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
                 loop.log(record)
                 ranks = dist.gather({"source": source.state_dict(), "torch_gen": torch_gen.get_state(),
                                      "collector": collector.state_dict()})
+                if dist.is_main:  # evaluable while the stage runs or after a kill; the state below resumes
+                    save_policy(policy, out / CHECKPOINT_DIR, extra={"stage": stage, "epoch": epoch + 1,
+                                                                     "init": str(start)})
                 loop.save_state({"epoch": epoch + 1, "meta": meta, "pool": pool.to_json(), "ranks": ranks})
                 bars.advance(bar, info=f"SR {100 * record['success_rate']:.0f}%  return {record['mean_return']:+.2f}  "
                                        f"kl_ref {record['kl_ref']:.4f}  pool {record['replay']}")
@@ -294,6 +300,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
         pool.save(out / POOL_FILE)
         save_policy(merge_lora(policy), out / POLICY_DIR, extra={"stage": stage, "init": str(start)})
         finish_meta(out, meta)
+        shutil.rmtree(out / CHECKPOINT_DIR, ignore_errors=True)  # superseded by policy/
     dist.barrier()
     return out
 

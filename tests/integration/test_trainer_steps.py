@@ -74,8 +74,19 @@ def test_steps_resume_mid_episode_equals_uninterrupted_run(tiny_run, tmp_path):
     state = torch.load(cut / "train_state.pt", weights_only=False)
     running = state["extra"]["ranks"][0]["collector"]
     assert running["flights"]  # the cut fell inside episodes
+    _assert_checkpoint_holds_the_state(cut, state, cfg)
     train_stage(cfg, 1, out=cut, progress=False, resume=True)
     _assert_same_run(full, cut)
+    assert not (cut / "checkpoint").exists()  # the finished stage's policy/ supersedes it
+
+
+def _assert_checkpoint_holds_the_state(stage_dir: Path, state: dict, cfg) -> None:
+    """The interrupted stage's `checkpoint/` is a policy checkpoint of the saved epoch's weights."""
+    from recoverfly.policy.checkpoint import load_policy
+
+    policy = load_policy(stage_dir / "checkpoint", cfg)
+    params = dict(policy.named_parameters())
+    assert state["weights"] and all(torch.equal(params[k], v) for k, v in state["weights"].items())
 
 
 def test_resume_after_the_budget_ended_the_stage(tiny_run, tmp_path):
