@@ -81,8 +81,10 @@ class RecoverflyConfig(Section):
     def section_hash(self, *sections: str) -> str:
         """Stable hash of some sections: the key that decides whether an output is stale.
 
-        Where things live and how fast they run (run.dir, data.dir, threads, workers, device)
-        do not change results, so they are left out: only `run.seed` counts from `run`.
+        Where things live and how they run (run.dir, data.dir, threads, workers, device) are
+        left out: only `run.seed` counts from `run`. Workers never change results; the thread
+        count and the device change floating-point rounding, so results made with another
+        are valid but not bit-identical (README, "Determinism and resuming").
         """
         raw = self.to_dict()
         raw["run"] = {"seed": raw["run"]["seed"]}
