@@ -11,6 +11,10 @@ data:
 eval:
   seeds: [1, 42, 12345]
   num_envs: 16
+  # The paper's episode rules, with which the published results were measured (the code
+  # default and `paper` play TravelUAV's: a far stop goes on, 10 distances never closer = collision).
+  far_stop: end
+  away_rule: paper
 bc:
   epochs: 8
   augment: true        # corrective states (the TravelUAV-DA analogue): +14 pp seen SR in our runs

@@ -6,6 +6,8 @@ data:
 eval:
   seeds: [1, 42, 12345]
   num_envs: 32
+  far_stop: continue     # TravelUAV's closed-loop rules (the code default)
+  away_rule: traveluav
 policy:
   backbone: {hidden_size: 1024, num_layers: 16, num_heads: 16, intermediate_size: 2816, max_position_embeddings: 512, vocab_size: 4096}
   vision: {channels: 128, tokens_per_view: 16}

@@ -64,7 +64,20 @@ class EvalConfig(Section):
     seeds: tuple[int, ...] = (1, 42, 12345)
     split: Literal["seen", "unseen-map", "unseen-object", "all"] = "all"
     max_episodes: int | None = Field(None, ge=1, description="cap per split, for quick looks")
-    osr_mode: Literal["achieved", "commanded"] = "achieved"
+    osr_mode: Literal["achieved", "commanded"] = Field(
+        "achieved", description="oracle success at the positions reached (AerialVLA) or at the commanded "
+                                "end points (TravelUAV's waypoints); they differ only on a blocked move")
+    # Episode rules (sim/events.py): the code default is TravelUAV's closed-loop evaluation;
+    # training always plays the paper's events. `tiny` and `default` keep the paper's rules,
+    # with which their published results were measured.
+    far_stop: Literal["continue", "end"] = Field(
+        "continue", description="a stop outside the success radius: 'continue' (TravelUAV) rules out a later "
+                                "success and the flight goes on until a stop after oracle success, a collision "
+                                "or the step limit; 'end' (the paper's early_stop / stuck events) ends it")
+    away_rule: Literal["traveluav", "paper"] = Field(
+        "traveluav", description="'traveluav': the last events.away_steps distances (the start's included) never "
+                                 "decrease, hovering too: recorded as a collision; 'paper': the distance grows "
+                                 "events.away_steps steps in a row: the away event")
     greedy: bool = True
     temperature: float = Field(1.0, gt=0)
     num_envs: int = Field(8, ge=1, description="episodes stepped together (batched policy)")

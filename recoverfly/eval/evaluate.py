@@ -8,15 +8,16 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EVAL_SPLITS
 from recoverfly.errors import DataError, UserError
 from recoverfly.eval.agents import BASELINES, Agent, make_agent
-from recoverfly.eval.runner import run_jobs
+from recoverfly.eval.runner import episode_rules, run_jobs
 from recoverfly.progress import Bars
+from recoverfly.sim.events import PAPER_RULES
 from recoverfly.io import write_json
 
 
@@ -40,6 +41,10 @@ def protocol_hash(cfg: RecoverflyConfig) -> str:
     outcome = {"osr_mode": e.osr_mode, "greedy": e.greedy, "temperature": e.temperature,
                "fixed_command": e.fixed_command, "start_jitter_m": e.start_jitter_m,
                "base": cfg.section_hash("sim", "events", "prompt")}
+    # The episode rules enter only where they differ from the paper's, so that evaluations made
+    # before they were options (all with the paper's rules) keep their hash.
+    paper = asdict(PAPER_RULES)
+    outcome.update({k: v for k, v in asdict(episode_rules(cfg)).items() if k != "oracle" and v != paper[k]})
     return hashlib.sha256(json.dumps(outcome, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -6,9 +6,10 @@ gt_length, steps, termination`.
 
 Conventions (see BENCHMARK.md "Metrics"):
 - SR, OSR, SPL are percentages; NE is the mean final distance to the goal in metres.
-- SPL term: S * L / max(L, P) with L = max(gt_length - 20, 0) (TravelUAV's reference length
-  minus the success radius). When L = P = 0 the ratio is defined as 1, so an episode that
-  succeeds without moving from inside the target region scores S * 1; L = 0 < P gives 0.
+- SPL term: S * max(L / max(L, P), 0) with L = gt_length - 20 (TravelUAV's `calculate_spl`:
+  the reference length minus the success radius, not clipped). So a reference of 20 m or less
+  scores 0, as in TravelUAV; its one undefined case, L = P = 0 (0/0, NaN there, which would
+  make the whole mean NaN), scores 0 too.
 - An empty subset (e.g. no hard episodes) has n = 0 and None for every metric, never NaN.
 - Over seeds: mean and *population* std (ddof = 0) of the per-seed values; one seed gives
   std 0. A seed with no episodes in a subset is left out of that subset's mean.
@@ -45,13 +46,11 @@ def canonical_split(name: str) -> str:
 
 
 def spl_term(success: bool, gt_length: float, path_length: float, success_radius: float = 20.0) -> float:
-    """One episode's SPL contribution in [0, 1] (see the module docstring for L = P = 0)."""
-    if not success:
+    """One episode's SPL contribution in [0, 1] (see the module docstring for L <= 0)."""
+    ref = float(gt_length) - success_radius
+    if not success or ref <= 0.0:
         return 0.0
-    ref = max(float(gt_length) - success_radius, 0.0)
-    path = max(float(path_length), 0.0)
-    denom = max(ref, path)
-    return 1.0 if denom == 0.0 else ref / denom
+    return ref / max(ref, float(path_length))
 
 
 def summarize(results: Sequence[Mapping[str, Any]], success_radius: float = 20.0) -> dict[str, Any]:

@@ -15,8 +15,15 @@ import numpy as np
 from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EpisodeRecord, Pose
 from recoverfly.eval.agents import Agent
+from recoverfly.sim.events import EpisodeRules
 
 Job = tuple[EpisodeRecord, int]  # (episode, evaluation seed)
+
+
+def episode_rules(cfg: RecoverflyConfig) -> EpisodeRules:
+    """The episode rules evaluation plays (`eval.far_stop`, `eval.away_rule`, `eval.osr_mode`)."""
+    e = cfg.eval
+    return EpisodeRules(far_stop=e.far_stop, away_rule=e.away_rule, oracle=e.osr_mode)
 
 
 def jitter_start(episode: EpisodeRecord, seed: int, radius: float) -> EpisodeRecord:
@@ -87,7 +94,7 @@ def run_jobs(
     factory = env_factory or VectorEnv
     played = 0
     venv = factory(cfg, num_envs=n, num_workers=cfg.run.num_workers if num_workers is None else num_workers,
-                   episode_source=source)
+                   episode_source=source, rules=episode_rules(cfg))
     with venv:
         finished: dict[int, Job | None] = {}
         observations = venv.reset()

@@ -20,7 +20,7 @@ from gymnasium.envs.registration import register, registry
 from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EpisodeRecord, ObjectRecord
 from recoverfly.rl.reward import reward_terms
-from recoverfly.sim.events import EventTracker
+from recoverfly.sim.events import PAPER_RULES, EpisodeRules, EventTracker
 from recoverfly.sim.prompt import PROMPT_CHARSET, PromptBuilder
 from recoverfly.sim.scene_spec import ObjectSpec, SceneSpec
 from recoverfly.sim.world import DronePose, World, kinematic_step
@@ -67,6 +67,7 @@ class UavVlnEnv(gym.Env):
         object_builder: ObjectBuilder | None = None,
         default_episode: EpisodeRecord | None = None,
         max_worlds: int = 1,
+        rules: EpisodeRules = PAPER_RULES,
     ):
         self.cfg = cfg
         self.scene_lookup = scene_lookup or _default_scene_lookup
@@ -89,7 +90,7 @@ class UavVlnEnv(gym.Env):
             "land": spaces.Discrete(2),
             "invalid": spaces.Discrete(2),
         })
-        self.tracker = EventTracker(cfg.events)
+        self.tracker = EventTracker(cfg.events, rules)  # training: the paper's rules; evaluation: eval.*
         self.world: World | None = None
         self.episode: EpisodeRecord | None = None
         self.pose: DronePose | None = None
@@ -137,8 +138,10 @@ class UavVlnEnv(gym.Env):
         prev = self.distance
         moved = 0.0
         collided = False
+        commanded = None  # distance of the point the command aims at (oracle success by command)
         if not land:
             new = kinematic_step(self.pose, float(cmd[0]), float(cmd[1]), float(cmd[2]))
+            commanded = math.dist(new.position, self.target)
             if self.world.sweep(self.pose.position, new.position):
                 collided = True  # blocked: the drone stays where it was
             else:
@@ -150,7 +153,7 @@ class UavVlnEnv(gym.Env):
         self.path_length += moved
         self.steps += 1
         self.distance = self._distance()
-        out = self.tracker.update(moved, self.distance, land=land, collided=collided)
+        out = self.tracker.update(moved, self.distance, land=land, collided=collided, commanded_distance=commanded)
         terms = reward_terms(prev, self.distance, out.event, invalid, self.cfg.reward)
         self._done = out.terminated or out.truncated
         return obs, float(sum(terms.values())), out.terminated, out.truncated, self._info(out.event, invalid, terms)

@@ -22,6 +22,7 @@ import numpy as np
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EpisodeRecord
+from recoverfly.sim.events import PAPER_RULES, EpisodeRules
 from recoverfly.sim.obs_buffer import ObsBuffer
 
 EpisodeSource = Callable[[int], EpisodeRecord | None]
@@ -61,18 +62,18 @@ def _replay(env, episode: EpisodeRecord, actions: list) -> tuple[dict, dict]:
     return obs, info
 
 
-def _make_envs(cfg, slots, scene_lookup, object_builder) -> dict:
+def _make_envs(cfg, slots, scene_lookup, object_builder, rules) -> dict:
     from recoverfly.sim.env import UavVlnEnv
 
-    return {s: UavVlnEnv(cfg, scene_lookup, object_builder) for s in slots}
+    return {s: UavVlnEnv(cfg, scene_lookup, object_builder, rules=rules) for s in slots}
 
 
 class _Server:
     """One backend's envs, answering commands, and the time spent inside them: `busy` returns
     the seconds served since the last `busy` (what `bench env` compares with the wall time)."""
 
-    def __init__(self, cfg, slots, scene_lookup, object_builder):
-        self.envs = _make_envs(cfg, slots, scene_lookup, object_builder)
+    def __init__(self, cfg, slots, scene_lookup, object_builder, rules):
+        self.envs = _make_envs(cfg, slots, scene_lookup, object_builder, rules)
         self.busy_s = 0.0
 
     def __call__(self, cmd: str, payload: dict):
@@ -90,8 +91,8 @@ class _Server:
             env.close()
 
 
-def _worker_main(conn, cfg, slots, scene_lookup, object_builder, buffer: ObsBuffer) -> None:
-    server = _Server(cfg, slots, scene_lookup, object_builder)
+def _worker_main(conn, cfg, slots, scene_lookup, object_builder, rules, buffer: ObsBuffer) -> None:
+    server = _Server(cfg, slots, scene_lookup, object_builder, rules)
     try:
         while True:
             cmd, payload = conn.recv()
@@ -110,9 +111,9 @@ def _worker_main(conn, cfg, slots, scene_lookup, object_builder, buffer: ObsBuff
 class _InProcess:
     """Envs in this process; never crashes, so it is never restarted."""
 
-    def __init__(self, cfg, slots, scene_lookup, object_builder):
+    def __init__(self, cfg, slots, scene_lookup, object_builder, rules):
         self.slots = slots
-        self.server = _Server(cfg, slots, scene_lookup, object_builder)
+        self.server = _Server(cfg, slots, scene_lookup, object_builder, rules)
         self._result: dict | None = None
 
     def submit(self, cmd: str, payload: dict) -> None:
@@ -129,18 +130,18 @@ class _InProcess:
 class _Process:
     """One worker process and its pipe; `collect` raises ConnectionError if the worker died."""
 
-    def __init__(self, ctx, cfg, slots, scene_lookup, object_builder):
+    def __init__(self, ctx, cfg, slots, scene_lookup, object_builder, rules):
         self.slots = slots
         self.buffer = ObsBuffer(ctx, cfg.sim.image_size, slots)  # outlives restarts
-        self._args = (ctx, cfg, slots, scene_lookup, object_builder)
+        self._args = (ctx, cfg, slots, scene_lookup, object_builder, rules)
         self._cmd = ""
         self._start()
 
     def _start(self) -> None:
-        ctx, cfg, slots, scene_lookup, object_builder = self._args
+        ctx, cfg, slots, scene_lookup, object_builder, rules = self._args
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main,
-                                args=(child, cfg, slots, scene_lookup, object_builder, self.buffer), daemon=True)
+                                args=(child, cfg, slots, scene_lookup, object_builder, rules, self.buffer), daemon=True)
         self.proc.start()
         child.close()  # so the parent sees EOF when the worker dies
 
@@ -217,6 +218,7 @@ class VectorEnv:
         object_builder=None,
         start_method: str = "spawn",
         max_restarts: int = 3,
+        rules: EpisodeRules = PAPER_RULES,
     ):
         if num_envs < 1:
             raise ValueError("num_envs must be at least 1")
@@ -229,10 +231,10 @@ class VectorEnv:
         self.restarts = 0
         shares = [list(map(int, a)) for a in np.array_split(np.arange(num_envs), max(1, min(num_workers, num_envs)))]
         if num_workers <= 0:
-            self._backends = [_InProcess(cfg, list(range(num_envs)), scene_lookup, object_builder)]
+            self._backends = [_InProcess(cfg, list(range(num_envs)), scene_lookup, object_builder, rules)]
         else:
             ctx = mp.get_context(start_method)
-            self._backends = [_Process(ctx, cfg, s, scene_lookup, object_builder) for s in shares]
+            self._backends = [_Process(ctx, cfg, s, scene_lookup, object_builder, rules) for s in shares]
         self._owner = {s: b for b, be in enumerate(self._backends) for s in be.slots}
 
     # -- the round trip with crash recovery -------------------------------------------------

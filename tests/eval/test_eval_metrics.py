@@ -3,6 +3,7 @@
 import json
 import math
 
+import numpy as np
 import pytest
 
 from recoverfly.errors import DataError
@@ -33,9 +34,26 @@ def test_spl_term_cases():
     assert spl_term(True, 120, 150) == pytest.approx(100 / 150)
     assert spl_term(True, 300, 250) == 1.0           # shorter than the reference: capped at 1
     assert spl_term(False, 300, 250) == 0.0
-    assert spl_term(True, 15, 0) == 1.0              # L = P = 0: defined as 1
-    assert spl_term(True, 15, 3) == 0.0              # L = 0 < P
     assert spl_term(True, 50, 40, success_radius=10) == 1.0
+
+
+def _traveluav_spl(gt_length, pred_length):
+    """utils/metric.py `calculate_spl` for one successful episode, numpy floats as there."""
+    path_length = np.float64(gt_length) - 20
+    with np.errstate(divide="ignore", invalid="ignore"):
+        spl = path_length / max(path_length, np.float64(pred_length))
+    return max(spl, 0)
+
+
+@pytest.mark.parametrize("gt, path", [(120, 150), (300, 250), (21, 0), (21, 0.5), (20, 3), (15, 3), (15, 0),
+                                      (0, 0), (0, 7), (19.99, 40), (40, 20)])
+def test_spl_term_is_traveluavs_formula_reference_of_20_m_or_less_included(gt, path):
+    assert spl_term(True, gt, path) == pytest.approx(float(_traveluav_spl(gt, path)))
+
+
+def test_spl_term_where_traveluav_divides_zero_by_zero():
+    assert np.isnan(_traveluav_spl(20, 0))  # TravelUAV's mean would be NaN; ours counts it 0
+    assert spl_term(True, 20, 0) == 0.0
 
 
 def test_summarize_hand_computed():
