@@ -28,7 +28,24 @@ bench_app = typer.Typer(help="Speed benchmarks that print measured figures.", no
 app.add_typer(config_app, name="config")
 app.add_typer(bench_app, name="bench")
 
-ConfigOpt = typer.Option(None, "-c", "--config", help="preset name (tiny, default, paper, ...) or YAML path")
+def _version(value: bool) -> None:
+    if value:
+        from recoverfly import __version__
+
+        typer.echo(f"recoverfly {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="print the version and exit"),
+) -> None:
+    """Failure-aware RL post-training of UAV vision-language-action policies (RecoverFly)."""
+
+
+PRESETS = sorted(p.stem for p in (Path(__file__).parent / "presets").glob("*.yaml"))  # without importing config
+ConfigOpt = typer.Option(None, "-c", "--config", metavar=f"[{'|'.join(PRESETS)}|PATH]",
+                         help="preset name or YAML path (default: default)")
 SetOpt = typer.Option(None, "--set", help="override: section.key=value (repeatable)")
 
 
@@ -137,7 +154,7 @@ ResumeOpt = typer.Option(False, "--resume", help="continue an interrupted run fr
 @app.command("train")
 @user_errors
 def train_cmd(
-    stage: int = typer.Option(..., "--stage", help="curriculum stage: 1 or 2"),
+    stage: int = typer.Option(..., "--stage", metavar="[1|2]", help="curriculum stage"),
     config: Optional[str] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
     init: Optional[Path] = InitOpt,
@@ -176,9 +193,11 @@ def evaluate_cmd(
     config: Optional[str] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
     policy: Optional[str] = typer.Option(
-        None, "--policy", help="expert | random | fixed | CHECKPOINT_DIR (default: newest of stage2, stage1, init)"
+        None, "--policy", metavar="[expert|random|fixed|DIR]",
+        help="a baseline or a policy checkpoint directory (default: newest of stage2, stage1, init)"
     ),
-    split: Optional[str] = typer.Option(None, "--split", help="seen | unseen-map | unseen-object | all"),
+    split: Optional[str] = typer.Option(None, "--split", metavar="[seen|unseen-map|unseen-object|all]",
+                                        help="test split(s) to evaluate"),
     seeds: Optional[str] = typer.Option(None, "--seeds", help="comma-separated evaluation seeds, e.g. 1,42,12345"),
     out: Optional[Path] = typer.Option(None, "--out", help="output directory (default RUN_DIR/eval/<policy>)"),
     as_json: bool = typer.Option(False, "--json", help="print metrics.json to stdout instead of a table"),
@@ -213,7 +232,7 @@ def pipeline_cmd(
 @app.command("study")
 @user_errors
 def study_cmd(
-    study: str = typer.Option(..., "--study", help="ablations | sampling | ppo"),
+    study: str = typer.Option(..., "--study", metavar="[ablations|sampling|ppo]", help="which paper study"),
     config: Optional[str] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
     seeds: Optional[str] = typer.Option(None, "--seeds", help="evaluation seeds"),
@@ -229,7 +248,7 @@ def study_cmd(
 @app.command("report")
 @user_errors
 def report_cmd(
-    kind: str = typer.Argument(..., help="main | ablations | sampling | replay | ppo | all"),
+    kind: str = typer.Argument(..., metavar="[main|ablations|sampling|replay|ppo|all]", help="which report"),
     run_dirs: Optional[list[Path]] = typer.Argument(None, help="run or study directories"),
     config: Optional[str] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,

@@ -49,6 +49,7 @@ def run_pipeline(cfg: RecoverflyConfig) -> Path:
     from recoverfly.rl.bc import pretrain
 
     run_dir = cfg.run_dir
+    cfg.save(run_dir)
     prepare_data(cfg)
     init = pretrain(cfg, resume=True, restart_stale=True)
     final = train_stages(cfg, run_dir, init)
@@ -78,6 +79,7 @@ def run_study(cfg: RecoverflyConfig, study: str) -> Path:
     init = pretrain(cfg, resume=True, restart_stale=True)
     study_dir = cfg.run_dir / "studies" / study
     study_dir.mkdir(parents=True, exist_ok=True)
+    cfg.save(study_dir)
     for variant in spec["variants"]:
         vdir = study_dir / variant["name"]
         vcfg = cfg.with_overrides({**variant["set"], "run.dir": str(vdir), "data.dir": str(cfg.data_dir)})
@@ -116,6 +118,8 @@ def build_report(cfg: RecoverflyConfig, kind: str, run_dirs: list[Path], out: Pa
         if not Path(d).is_dir():
             hint = f"recoverfly study --study {study}" if study else "recoverfly pipeline"
             raise MissingPrerequisite(f"{d} does not exist: run `{hint}` first")
-    return report(kind, [Path(d) for d in run_dirs], Path(out) if out else cfg.run_dir / "report",
+    out = Path(out) if out else cfg.run_dir / "report"
+    cfg.save(out)
+    return report(kind, [Path(d) for d in run_dirs], out,
                   console=console, seeds=[str(s) for s in cfg.eval.seeds],
                   rare_threshold=cfg.curriculum.rare_threshold)

@@ -22,8 +22,9 @@ from recoverfly.config.rl import CurriculumConfig, KLConfig, PPOConfig, ReplayCo
 from recoverfly.config.sim import EventsConfig, PromptConfig, RewardConfig, SimConfig
 from recoverfly.errors import ConfigError
 
-PRESETS_DIR = Path(__file__).resolve().parents[2] / "presets"
+PRESETS_DIR = Path(__file__).resolve().parents[1] / "presets"  # package data (pyproject)
 DEFAULT_PRESET = "default"
+CONFIG_FILE = "config.yaml"  # the resolved config, saved in every output directory
 
 
 class RunConfig(Section):
@@ -77,6 +78,16 @@ class RecoverflyConfig(Section):
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+    def save(self, directory: str | Path) -> Path:
+        """Write the resolved config as `directory/config.yaml`: every output says what made it
+        (`recoverfly -c DIR/config.yaml ...` reruns it)."""
+        from recoverfly.io import write_text
+
+        path = Path(directory) / CONFIG_FILE
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_text(path, self.to_yaml())
+        return path
 
     def section_hash(self, *sections: str) -> str:
         """Stable hash of some sections: the key that decides whether an output is stale.

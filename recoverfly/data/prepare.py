@@ -165,7 +165,10 @@ def prepare_data(cfg, out: Path | None = None, force: bool = False, progress: bo
         if progress:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-            with Progress(TextColumn("prepare-data"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()) as bar:
+            from recoverfly.progress import stderr_console
+
+            with Progress(TextColumn("prepare-data"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                          console=stderr_console()) as bar:
                 task = bar.add_task("episodes", total=total)
                 for split in SPLITS:
                     episodes[split] = generate_split(cfg, split, bar, task)
@@ -176,6 +179,7 @@ def prepare_data(cfg, out: Path | None = None, force: bool = False, progress: bo
             write_jsonl(tmp / f"{split}.jsonl", recs)
         manifest = _manifest(cfg, tmp, episodes)
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+        cfg.save(tmp)
         old = out.parent / f".{out.name}.old-{os.getpid()}"
         if out.exists():
             os.replace(out, old)

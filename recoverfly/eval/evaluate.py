@@ -118,6 +118,7 @@ def evaluate(
     agent = agent or make_agent(cfg, policy)
     out_dir = Path(out) if out else cfg.run_dir / "eval" / agent.name
     out_dir.mkdir(parents=True, exist_ok=True)
+    cfg.save(out_dir)
     splits = eval_splits(cfg)
     seeds = list(cfg.eval.seeds)
     _check_meta(
@@ -151,7 +152,7 @@ def evaluate(
         return EvalResult(metrics=metrics, out_dir=out_dir)
 
     with episodes_path.open("a") as fh, Bars(progress) as bars:
-        bar = bars.add(f"evaluate {agent.name}", len(jobs), len(have))
+        bar = bars.add(f"evaluate {out_dir.name}", len(jobs), len(have))  # the directory the results land in
 
         def on_result(line: dict) -> None:
             fh.write(json.dumps(line, sort_keys=True) + "\n")

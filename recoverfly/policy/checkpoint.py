@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +28,7 @@ from transformers import AutoConfig, AutoModelForCausalLM
 
 from recoverfly.config.policy import LoraConfig
 from recoverfly.errors import CheckpointError
+from recoverfly.io import temp_dir_beside
 from recoverfly.policy.actions import ActionGrammar
 from recoverfly.policy.model import VlaPolicy, enable_lora
 from recoverfly.policy.tokenizer import bind_grammar, load_tokenizer
@@ -45,8 +45,7 @@ def _write_json(path: Path, data: Any) -> None:
 def save_policy(policy: VlaPolicy, directory: str | Path, extra: dict[str, Any] | None = None) -> Path:
     """Write the policy atomically to `directory` (replacing an older checkpoint there)."""
     final = Path(directory)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
+    tmp = temp_dir_beside(final)
     try:
         state = {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()}  # clone: tied weights
         save_file(state, str(tmp / "model.safetensors"), metadata={"format": FORMAT})

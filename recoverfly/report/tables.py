@@ -296,7 +296,7 @@ def _sr_rows(table: Table, init: Entry | None, entries: Sequence[Entry], refs: d
                            "splits' means.")
 
 
-# The component keys of presets/studies/ablations.yaml (and older spellings) -> Table 4 headers.
+# The component keys of recoverfly/presets/studies/ablations.yaml (and older spellings) -> Table 4 headers.
 COMPONENT_LABELS = {
     "failure_replay": "Failure Replay",
     "replay": "Failure Replay",

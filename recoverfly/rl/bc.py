@@ -153,6 +153,7 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
         enable_lora(policy, cfg.policy.lora)
     grammar, pad_id = policy.grammar, policy.tokenizer.pad_token_id
     out.mkdir(parents=True, exist_ok=True)
+    cfg.save(out)
 
     with Bars(progress) as bar:
         task = bar.add("render demonstrations", len(fit_eps) + len(val_eps))

@@ -200,6 +200,8 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     dist = init_distributed(cfg.run.device)
     configure_torch(cfg.run.threads)
     out.mkdir(parents=True, exist_ok=True)
+    if dist.is_main:
+        cfg.save(out)
     base_seed = cfg.run.seed + 1000 * stage
     seed_everything(base_seed)  # the same on every rank: identical weights, incl. the LoRA init
     dataset = load_dataset(cfg)

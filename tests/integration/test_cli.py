@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import yaml
 from typer.testing import CliRunner
 
 from recoverfly.cli import app
@@ -57,6 +58,7 @@ def test_evaluate_baselines_json_and_resume(tiny_run, tmp_path):
     res = run("evaluate", "-c", "tiny", *sets(overrides), "--policy", "expert", "--split", "seen", "--out", str(out), "--json")
     assert res.exit_code == 0, res.output
     metrics = json.loads(res.stdout)  # --json prints only the metrics (no progress bar)
+    assert yaml.safe_load((out / "config.yaml").read_text())["eval"]["split"] == "seen"
     assert set(metrics) == {"seen"} and metrics["seen"]["full"]["SR"] == 100.0
     lines = (out / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == cfg.eval.max_episodes * len(cfg.eval.seeds)
