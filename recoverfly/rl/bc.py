@@ -22,7 +22,7 @@ from recoverfly.progress import Bars
 from recoverfly.io import write_json
 from recoverfly.rl.loop import STATE_FILE, TrainLoop, configure_torch, seed_everything, state_meta
 from recoverfly.rl.optim import split_params
-from recoverfly.rl.rollout import policy_obs
+from recoverfly.rl.rollout import POLICY_KEYS, policy_obs
 
 DIRECTION_PHRASES = ("straight ahead", "forward-right", "to your right", "to your right rear",
                      "forward-left", "to your left", "to your left rear", "")
@@ -61,48 +61,89 @@ def _recovery_command(ep, k: int, pose, cfg: RecoverflyConfig) -> tuple[float, f
     return dx, dz, float(np.clip(dpsi, *a.yaw))
 
 
-def render_demonstrations(cfg: RecoverflyConfig, episodes, grammar, pad_id: int, rng: np.random.Generator,
-                          env=None, progress=None) -> list[tuple[dict, list[int], list[bool]]]:
-    """(observation, expert tokens, decision mask) for every expert state (+ augmented states)."""
-    from recoverfly.data.episodes import Pose
-    from recoverfly.sim.env import UavVlnEnv
+def _expert_commands(ep) -> list[dict]:
+    """The env actions of the expert's replay: its commands up to (not including) LAND."""
+    out = []
+    for dx, dz, dpsi, land in ep.expert_actions:
+        if land:
+            break
+        out.append({"command": np.array([dx, dz, dpsi], np.float32), "land": 0, "invalid": 0})
+    return out
 
-    env = env or UavVlnEnv(cfg)
-    aug_env = None
-    samples = []
-    for ep in episodes:
-        obs, info = env.reset(options={"episode": ep})
-        for k, (dx, dz, dpsi, land) in enumerate(ep.expert_actions):
-            tokens, mask = grammar.encode_padded((dx, dz, dpsi), bool(land), pad_id)
-            samples.append((policy_obs(obs), tokens, mask))
-            if cfg.bc.augment and not land and rng.random() < cfg.bc.augment_fraction:
-                pose = tuple(float(v) for v in obs["pose"])
-                offset = rng.uniform(-2.0, 2.0, size=2)
-                yaw = pose[3] + rng.choice([-1, 1]) * rng.uniform(math.radians(15), math.radians(45))
-                start = Pose(x=pose[0] + offset[0], y=pose[1] + offset[1], z=pose[2], yaw=yaw)
-                aug_env = aug_env or UavVlnEnv(cfg)  # a second world keeps the expert's trajectory intact
-                aug_obs, _ = aug_env.reset(options={"episode": ep.model_copy(update={"start": start})})
-                cmd = _recovery_command(ep, k, (start.x, start.y, start.z, start.yaw), cfg)
-                a_tokens, a_mask = grammar.encode_padded(cmd, False, pad_id)
-                samples.append((policy_obs(aug_obs), a_tokens, a_mask))
-            if land:
-                break
-            obs, _, terminated, truncated, info = env.step(
-                {"command": np.array([dx, dz, dpsi], np.float32), "land": int(land), "invalid": 0})
-            if terminated or truncated:
-                break
-        if progress:
-            progress()
-    env.close()
-    if aug_env is not None:
-        aug_env.close()
-    return samples
+
+def demonstration_env(cfg: RecoverflyConfig, scene_lookup=None, object_builder=None):
+    """The env slots demonstrations are rendered in: one per worker (`run.num_workers`), or one
+    in-process slot. Rendering does not depend on this choice."""
+    from recoverfly.sim.vector import VectorEnv
+
+    workers = cfg.run.num_workers
+    return VectorEnv(cfg, num_envs=max(1, workers), num_workers=workers, episode_source=lambda slot: None,
+                     scene_lookup=scene_lookup, object_builder=object_builder)
+
+
+def render_demonstrations(cfg: RecoverflyConfig, episodes, grammar, pad_id: int, rng: np.random.Generator,
+                          venv=None, progress=None) -> list[tuple[dict, list[int], list[bool]]]:
+    """(observation, expert tokens, decision mask) for every expert state (+ augmented states).
+
+    Three phases, so the env work runs in the workers while the result stays that of one env
+    replaying the episodes in order: the expert replays are rendered (any slot, any order),
+    then `rng` decides, state by state in episode order, which states are perturbed and how
+    (the draws of a sequential replay), then the perturbed starts are rendered (each a fresh
+    reset, in a world apart from the expert's trajectory). `progress(n)`: n episodes done."""
+    from recoverfly.data.episodes import Pose
+
+    own = venv is None
+    venv = venv or demonstration_env(cfg)
+    keys = POLICY_KEYS + ("pose",)
+    try:
+        jobs = [(ep, _expert_commands(ep)) for ep in episodes]
+        traces = venv.trace(jobs, keys, progress=progress)
+        plan: list[tuple[int, list[int], list[bool]]] = []  # (index of its observation, tokens, mask)
+        observations: list[dict] = []
+        aug_jobs: list[tuple] = []
+        for ep, trace in zip(episodes, traces):
+            for k, (dx, dz, dpsi, land) in enumerate(ep.expert_actions[:len(trace)]):
+                obs = trace[k]
+                tokens, mask = grammar.encode_padded((dx, dz, dpsi), bool(land), pad_id)
+                observations.append(policy_obs(obs))
+                plan.append((len(observations) - 1, tokens, mask))
+                if cfg.bc.augment and not land and rng.random() < cfg.bc.augment_fraction:
+                    pose = tuple(float(v) for v in obs["pose"])
+                    offset = rng.uniform(-2.0, 2.0, size=2)
+                    yaw = pose[3] + rng.choice([-1, 1]) * rng.uniform(math.radians(15), math.radians(45))
+                    start = Pose(x=pose[0] + offset[0], y=pose[1] + offset[1], z=pose[2], yaw=yaw)
+                    cmd = _recovery_command(ep, k, (start.x, start.y, start.z, start.yaw), cfg)
+                    a_tokens, a_mask = grammar.encode_padded(cmd, False, pad_id)
+                    aug_jobs.append((ep.model_copy(update={"start": start}), []))
+                    plan.append((-len(aug_jobs), a_tokens, a_mask))
+                if land:
+                    break
+        augmented = [policy_obs(t[0]) for t in venv.trace(aug_jobs, POLICY_KEYS, per_slot=16)] if aug_jobs else []
+    finally:
+        if own:
+            venv.close()
+    return [(observations[i] if i >= 0 else augmented[-i - 1], tokens, mask) for i, tokens, mask in plan]
 
 
 def _batches(n: int, batch_size: int, gen: torch.Generator):
     order = torch.randperm(n, generator=gen).tolist()
     for i in range(0, n, batch_size):
         yield order[i:i + batch_size]
+
+
+def bc_epoch(policy, samples, loop: TrainLoop, batch_size: int, gen: torch.Generator, on_step=None):
+    """One pass over the samples in the generator's order, one optimiser step per batch:
+    (losses, token accuracies, the last step's grad norm)."""
+    losses, accs, grad_norm = [], [], 0.0
+    for idx in _batches(len(samples), batch_size, gen):
+        loss, acc = _bc_step(policy, samples, idx, grad=True)
+        grad_norm = loop.step(loss)
+        loop.schedule_step()
+        losses.append(loss.item())
+        accs.append(acc)
+        if on_step:
+            on_step(losses[-1], acc)
+    return losses, accs, grad_norm
 
 
 def _bc_step(policy, samples, idx, grad: bool):
@@ -157,9 +198,11 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
 
     with Bars(progress) as bar:
         task = bar.add("render demonstrations", len(fit_eps) + len(val_eps))
-        fit = render_demonstrations(cfg, fit_eps, grammar, pad_id, rng, progress=lambda: bar.advance(task))
-        val = render_demonstrations(cfg, val_eps, grammar, pad_id, np.random.default_rng(cfg.run.seed + 1),
-                                    progress=lambda: bar.advance(task))
+        advance = lambda n: [bar.advance(task) for _ in range(n)]
+        with demonstration_env(cfg) as venv:
+            fit = render_demonstrations(cfg, fit_eps, grammar, pad_id, rng, venv=venv, progress=advance)
+            val = render_demonstrations(cfg, val_eps, grammar, pad_id, np.random.default_rng(cfg.run.seed + 1),
+                                        venv=venv, progress=advance)
         if not fit:
             raise UserError("no expert demonstrations to clone: the train split is empty")
         steps_per_epoch = math.ceil(len(fit) / cfg.bc.batch_size)
@@ -175,14 +218,9 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
             gen.set_state(extra["gen"])
         train_task = bar.add("behaviour cloning", cfg.bc.epochs * steps_per_epoch, start_epoch * steps_per_epoch)
         for epoch in range(start_epoch, cfg.bc.epochs):
-            t0, losses, accs = time.perf_counter(), [], []
-            for idx in _batches(len(fit), cfg.bc.batch_size, gen):
-                loss, acc = _bc_step(policy, fit, idx, grad=True)
-                grad_norm = loop.step(loss)
-                loop.schedule_step()
-                losses.append(loss.item())
-                accs.append(acc)
-                bar.advance(train_task, info=f"loss {losses[-1]:.3f} acc {acc:.2f}")
+            t0 = time.perf_counter()
+            losses, accs, grad_norm = bc_epoch(policy, fit, loop, cfg.bc.batch_size, gen, on_step=lambda loss, acc:
+                                               bar.advance(train_task, info=f"loss {loss:.3f} acc {acc:.2f}"))
             val_loss, val_acc = _evaluate(policy, val, cfg.bc.batch_size)
             record = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "token_acc": float(np.mean(accs)),
                       "val_loss": val_loss, "val_token_acc": val_acc, "grad_norm": grad_norm,
@@ -196,7 +234,7 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
     return out
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def _evaluate(policy, samples, batch_size: int) -> tuple[float | None, float | None]:
     if not samples:
         return None, None

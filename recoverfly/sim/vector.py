@@ -44,6 +44,8 @@ def _serve(envs: dict, cmd: str, payload: dict) -> dict:
         return {s: envs[s].step(a) for s, a in payload.items()}
     if cmd == "replay":  # reset, then re-apply the actions taken so far: the episode's state again
         return {s: _replay(envs[s], ep, actions) for s, (ep, actions) in payload.items()}
+    if cmd == "trace":  # fixed action sequences, every observation along the way
+        return {s: [_trace(envs[s], ep, actions, keys) for ep, actions in jobs] for s, (jobs, keys) in payload.items()}
     if cmd == "spin":  # busy-wait, no env: the benchmark's lockstep round trip at a fixed cost
         for s, seconds in payload.items():
             end = time.perf_counter() + seconds
@@ -60,6 +62,19 @@ def _replay(env, episode: EpisodeRecord, actions: list) -> tuple[dict, dict]:
         if terminated or truncated:
             raise ValueError(f"replaying episode {episode.id}: it ended after {len(actions)} actions or fewer")
     return obs, info
+
+
+def _trace(env, episode: EpisodeRecord, actions: list, keys: tuple[str, ...]) -> list[dict]:
+    """The observations (only `keys`) after the reset and after each action, up to the step that
+    ends the episode (its observation left out) or the last action."""
+    obs, _ = env.reset(options={"episode": episode})
+    out = [{k: obs[k] for k in keys}]
+    for a in actions:
+        obs, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            break
+        out.append({k: obs[k] for k in keys})
+    return out
 
 
 def _make_envs(cfg, slots, scene_lookup, object_builder, rules) -> dict:
@@ -333,6 +348,43 @@ class VectorEnv:
             if not todo:
                 return [obs.get(i) for i in range(self.num_envs)]
         raise WorkerCrashed(f"env workers kept dying while replaying slots {sorted(todo)}")
+
+    def trace(self, jobs: list[tuple[EpisodeRecord, list]], keys: tuple[str, ...], costs: list[float] | None = None,
+              per_slot: int = 4, progress: Callable[[int], None] | None = None) -> list[list[dict]]:
+        """For each (episode, actions) job, `_trace`'s observations (the `keys` of each), in job order.
+
+        Jobs go out in rounds of `per_slot` per slot, each round's jobs placed on the least loaded
+        slot by `costs` (longest first), so the workers finish a round together. A job's result
+        depends only on the job (the sim is deterministic), never on its slot or the worker
+        count. A worker that dies is restarted and its jobs sent again. `progress(n)` is called
+        with the number of jobs each round finished. Running episodes are dropped."""
+        self.episodes = [None] * self.num_envs
+        costs = list(costs) if costs is not None else [1.0 + len(a) for _, a in jobs]
+        results: list[list[dict] | None] = [None] * len(jobs)
+        size = self.num_envs * per_slot
+        for start in range(0, len(jobs), size):
+            todo = list(range(start, min(start + size, len(jobs))))
+            for _ in range(self.max_restarts + 1):
+                load = {s: 0.0 for s in range(self.num_envs)}
+                placed: dict[int, list[int]] = {s: [] for s in range(self.num_envs)}
+                for j in sorted(todo, key=lambda j: (-costs[j], j)):
+                    slot = min(load, key=lambda s: (load[s], s))
+                    load[slot] += costs[j]
+                    placed[slot].append(j)
+                payload = {s: ([jobs[j] for j in js], keys) for s, js in placed.items() if js}
+                got, restarted = self._run("trace", payload)
+                for s, js in placed.items():
+                    if js and s in got and s not in restarted:
+                        for j, res in zip(js, got[s], strict=True):
+                            results[j] = res
+                todo = [j for j in todo if results[j] is None]
+                if not todo:
+                    break
+            else:
+                raise WorkerCrashed(f"env workers kept dying while tracing {len(todo)} episodes")
+            if progress:
+                progress(min(start + size, len(jobs)) - start)
+        return results  # type: ignore[return-value]
 
     def step(self, actions: list[Any]):
         """Step every active slot; returns (obs, rewards, terminated, truncated, infos).
