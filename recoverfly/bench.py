@@ -46,13 +46,37 @@ def bench_policy(cfg: RecoverflyConfig, console: Console | None = None) -> dict:
     return result
 
 
+def _compute_lines(result: dict) -> str:
+    """The FLOP/s, share-of-peak, FLOPs-per-item and peak-memory lines of a learner benchmark."""
+    return (
+        f"{result['step_name']:<14} {result['achieved_flops_per_s'] / 1e9:.1f} GFLOP/s achieved, "
+        f"{100 * result['share_of_peak']:.0f}% of the fp32 matmul peak {result['matmul_peak_flops_per_s'] / 1e9:.1f} "
+        f"GFLOP/s ({result['threads']} threads, same run)\n"
+        f"FLOPs          {result['flops_per_item'] / 1e6:.1f} MFLOP per {result['item']} "
+        f"(matmul, conv, attention; forward + backward)\n"
+        f"peak RSS       {result['peak_rss_mib']:.0f} MiB main process, {result['peak_rss_children_mib']:.0f} MiB largest worker"
+    )
+
+
+def _peaks(policy) -> dict:
+    """The matmul peak at a large square shape and at the model's token x hidden shapes."""
+    from recoverfly.perf import matmul_peak
+
+    hidden = policy.backbone.get_input_embeddings().weight.shape[1]
+    inter = getattr(policy.backbone.config, "intermediate_size", 4 * hidden)
+    return matmul_peak(((1024, 1024, 1024), (1184, hidden, hidden), (1184, hidden, inter)))
+
+
 def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: int = 2) -> dict:
-    """Rollout env-steps/s with the policy in the loop, PPO update tokens/s, time shares."""
+    """Rollout env-steps/s with the policy in the loop, PPO update tokens/s, time shares, the
+    update's FLOP/s against the matmul peak, FLOPs per transition and peak memory."""
+    import copy
     import tempfile
     from pathlib import Path
 
     import torch
 
+    from recoverfly.perf import count_flops, peak_rss_mib
     from recoverfly.policy.model import enable_lora
     from recoverfly.rl.bc import build_initial_policy
     from recoverfly.rl.loop import TrainLoop, configure_torch
@@ -81,7 +105,12 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     factory = lambda num_envs, episode_source: VectorEnv(cfg, num_envs=num_envs, num_workers=cfg.run.num_workers,
                                                         episode_source=episode_source, scene_lookup=scene_lookup,
                                                         object_builder=object_builder)
+
+    def update(model, rollout, step, gen, reference):
+        return ppo_update(model, rollout, cfg, step, gen, reference=reference)
+
     reference = reference_fn(policy, cfg)
+
     gen = torch.Generator().manual_seed(0)
     collector = Collector(policy, factory, cfg.ppo.num_envs, cfg.ppo.temperature, gen)
     with tempfile.TemporaryDirectory() as tmp:
@@ -94,13 +123,28 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
             rollout = collector.collect_epoch(next_task, cfg.ppo.global_batch, cfg.ppo.rollout, cfg.ppo.gamma,
                                               cfg.ppo.lam)
             t1 = time.perf_counter()
-            metrics = ppo_update(policy, rollout, cfg, loop.step, gen, reference=reference)
+            metrics = update(policy, rollout, loop.step, gen, reference)
             update_s += time.perf_counter() - t1
             roll_s += t1 - t0
             steps += len(rollout.transitions)
             tokens += int(sum(int(t.mask.sum()) for t in rollout.transitions)) * metrics["passes"]
     collector.close()
+    # The FLOPs of one update, counted on a copy over the last rollout (the counter's own
+    # overhead stays out of the timed updates); every update has the same work per transition.
+    twin = copy.deepcopy(policy)
+
+    def backward_only(loss):
+        twin.zero_grad(set_to_none=True)
+        loss.backward()
+        return 0.0
+
+    flops, _ = count_flops(lambda: update(twin, rollout, backward_only, torch.Generator().manual_seed(0),
+                                          reference_fn(twin, cfg)))
+    flops_per_transition = flops / max(1, len(rollout.transitions))
+    peaks = _peaks(policy)
+    rss = peak_rss_mib()
     total = roll_s + update_s
+    achieved = flops_per_transition * steps / update_s
     result = {
         "rollout_env_steps_per_s": steps / roll_s,
         "update_tokens_per_s": tokens / update_s,
@@ -109,11 +153,107 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
         "share_update": update_s / total,
         "share_other": max(0.0, 1 - (collector.timings["env_s"] + collector.timings["policy_s"] + update_s) / total),
         "transitions": steps,
+        "step_name": "PPO update",
+        "item": "transition",
+        "flops_per_item": flops_per_transition,
+        "achieved_flops_per_s": achieved,
+        "matmul_peak_flops_per_s": peaks["peak"],
+        "matmul_flops_per_s": peaks["flops_per_s"],
+        "share_of_peak": achieved / peaks["peak"],
+        "threads": peaks["threads"],
+        "peak_rss_mib": rss["self"],
+        "peak_rss_children_mib": rss["children"],
     }
     console.print(
         f"rollout        {result['rollout_env_steps_per_s']:.0f} env steps/s ({cfg.ppo.num_envs} envs, policy in the loop)\n"
         f"PPO update     {result['update_tokens_per_s']:.0f} action tokens/s\n"
         f"time shares    env {100 * result['share_env']:.0f}%  policy inference {100 * result['share_policy_inference']:.0f}%  "
-        f"update {100 * result['share_update']:.0f}%  other {100 * result['share_other']:.0f}%"
+        f"update {100 * result['share_update']:.0f}%  other {100 * result['share_other']:.0f}%\n"
+        + _compute_lines(result),
+        soft_wrap=True,
+    )
+    return result
+
+
+def bench_pretrain(cfg: RecoverflyConfig, console: Console | None = None, episodes: int = 16) -> dict:
+    """Behaviour cloning's two costs on `episodes` train episodes: rendering the demonstrations
+    (in `run.num_workers` env workers) and one epoch of BC steps, with the BC step's FLOP/s
+    against the matmul peak, FLOPs per sample, the time shares and peak memory."""
+    import copy
+    import tempfile
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+
+    from recoverfly.perf import count_flops, peak_rss_mib
+    from recoverfly.policy.model import enable_lora
+    from recoverfly.rl.bc import _bc_step, bc_epoch, build_initial_policy, demonstration_env, render_demonstrations
+    from recoverfly.rl.loop import TrainLoop, configure_torch
+    from recoverfly.rl.optim import split_params
+
+    configure_torch(cfg.run.threads)
+    console = console or Console()
+    eps = _dataset_episodes(cfg, limit=episodes)
+    scene_lookup = object_builder = None
+    if not eps:
+        from recoverfly.sim.testing import city_episodes, fixture_object, fixture_scene
+
+        eps, scene_lookup, object_builder = city_episodes(episodes), fixture_scene, fixture_object
+    policy = build_initial_policy(cfg, eps)
+    if cfg.bc.train == "lora":
+        enable_lora(policy, cfg.policy.lora)
+    t0 = time.perf_counter()
+    with demonstration_env(cfg, scene_lookup, object_builder) as venv:
+        t1 = time.perf_counter()
+        samples = render_demonstrations(cfg, eps, policy.grammar, policy.tokenizer.pad_token_id,
+                                        np.random.default_rng(cfg.run.seed), venv=venv)
+        render_s = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    gen = torch.Generator().manual_seed(cfg.run.seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        steps = -(-len(samples) // cfg.bc.batch_size)
+        loop = TrainLoop(policy, Path(tmp), {"policy": split_params(policy)["policy"], "value": []},
+                         {"policy": cfg.bc.lr, "value": 0.0}, cfg.bc.weight_decay, cfg.bc.grad_clip, 0, steps, 1.0)
+        t3 = time.perf_counter()
+        bc_epoch(policy, samples, loop, cfg.bc.batch_size, gen)
+        train_s = time.perf_counter() - t3
+    total = time.perf_counter() - t0
+    # FLOPs of one full batch's forward + backward, counted on a copy
+    twin = copy.deepcopy(policy)
+    idx = list(range(min(cfg.bc.batch_size, len(samples))))
+    flops, _ = count_flops(lambda: _bc_step(twin, samples, idx, grad=True)[0].backward())
+    flops_per_sample = flops / len(idx)
+    peaks = _peaks(policy)
+    rss = peak_rss_mib()
+    achieved = flops_per_sample * len(samples) / train_s
+    result = {
+        "episodes": len(eps),
+        "samples": len(samples),
+        "render_samples_per_s": len(samples) / render_s,
+        "bc_samples_per_s": len(samples) / train_s,
+        "share_render": render_s / total,
+        "share_bc_step": train_s / total,
+        "share_other": max(0.0, 1 - (render_s + train_s) / total),
+        "workers": cfg.run.num_workers,
+        "step_name": "BC step",
+        "item": "sample",
+        "flops_per_item": flops_per_sample,
+        "achieved_flops_per_s": achieved,
+        "matmul_peak_flops_per_s": peaks["peak"],
+        "matmul_flops_per_s": peaks["flops_per_s"],
+        "share_of_peak": achieved / peaks["peak"],
+        "threads": peaks["threads"],
+        "peak_rss_mib": rss["self"],
+        "peak_rss_children_mib": rss["children"],
+    }
+    console.print(
+        f"render         {result['render_samples_per_s']:.1f} demonstration samples/s ({len(samples)} samples of "
+        f"{len(eps)} episodes, {cfg.run.num_workers} workers)\n"
+        f"BC step        {result['bc_samples_per_s']:.1f} samples/s (batch {cfg.bc.batch_size})\n"
+        f"time shares    render {100 * result['share_render']:.0f}%  BC step {100 * result['share_bc_step']:.0f}%  "
+        f"other {100 * result['share_other']:.0f}%\n"
+        + _compute_lines(result),
+        soft_wrap=True,
     )
     return result

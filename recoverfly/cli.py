@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -132,8 +133,10 @@ def pretrain_cmd(
     from recoverfly.rl.bc import pretrain
 
     cfg = _load(config, set_)
+    t0 = time.perf_counter()
     path = pretrain(cfg, out=out, resume=resume)
     typer.echo(f"initial policy: {path}")
+    typer.echo(f"wall time: {time.perf_counter() - t0:.0f} s")
 
 
 def _train(stage: int, config, set_, init, out, resume) -> None:
@@ -292,6 +295,16 @@ def bench_train_cmd(config: Optional[str] = ConfigOpt, set_: Optional[list[str]]
     from recoverfly.bench import bench_train
 
     bench_train(_load(config, set_))
+
+
+@bench_app.command("pretrain")
+@user_errors
+def bench_pretrain_cmd(config: Optional[str] = ConfigOpt, set_: Optional[list[str]] = SetOpt,
+                       episodes: int = typer.Option(16, "--episodes", min=1, help="train episodes to render and clone")) -> None:
+    """Demonstration rendering and BC step speed, FLOP/s against the matmul peak, time shares."""
+    from recoverfly.bench import bench_pretrain
+
+    bench_pretrain(_load(config, set_), episodes=episodes)
 
 
 def main() -> None:  # pragma: no cover - console entry point
