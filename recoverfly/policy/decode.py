@@ -42,6 +42,7 @@ class ActOutput:
     logprobs: torch.Tensor  # [B, K] behaviour log-probs, 0 where mask is False
     values: torch.Tensor  # [B]
     actions: list[dict[str, Any]]  # env actions
+    visual: torch.Tensor | None = None  # [B, V, hidden] visual tokens, kept when the vision encoder is frozen
 
 
 @dataclass
@@ -81,9 +82,11 @@ def position_ids_from_mask(mask: torch.Tensor) -> torch.Tensor:
     return (mask.long().cumsum(-1) - 1).masked_fill(mask == 0, 0)
 
 
-def prefix_embeddings(policy: VlaPolicy, inputs: PolicyInputs) -> tuple[torch.Tensor, torch.Tensor]:
-    """[visual][padded prompt] embeddings and their attention mask."""
-    vis = policy.vision(inputs.pixels)
+def prefix_embeddings(policy: VlaPolicy, inputs: PolicyInputs,
+                      visual: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """[visual][padded prompt] embeddings and their attention mask; `visual`: the inputs' visual
+    tokens computed before (by `policy.visual_tokens`), else they are computed here."""
+    vis = visual if visual is not None else policy.visual_tokens(inputs.pixels)
     txt = policy.embed_tokens(inputs.input_ids)
     ones = torch.ones(vis.shape[:2], dtype=inputs.attention_mask.dtype, device=vis.device)
     return torch.cat([vis.to(txt.dtype), txt], 1), torch.cat([ones, inputs.attention_mask], 1)
@@ -105,13 +108,13 @@ def _finish(policy: VlaPolicy, tokens: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def prefill(policy: VlaPolicy, inputs: PolicyInputs, decoder=None):
+def prefill(policy: VlaPolicy, inputs: PolicyInputs, decoder=None, visual: torch.Tensor | None = None):
     """Vision encoder + one pass over visual and prompt tokens, filling a KV cache.
 
     Returns the last prompt token's hidden state, the attention mask, the position ids and the
     cache. Every decoder (ours and `generate()`) pays this cost once per step."""
     decoder = decoder or policy.decoder()
-    embeds, mask = prefix_embeddings(policy, inputs)
+    embeds, mask = prefix_embeddings(policy, inputs, visual)
     pos = position_ids_from_mask(mask)
     cache = DynamicCache(config=policy.backbone.config)
     h = decoder(inputs_embeds=embeds, attention_mask=mask, position_ids=pos, cache=cache,
@@ -143,7 +146,8 @@ def act(policy: VlaPolicy, inputs: PolicyInputs, greedy: bool = False, temperatu
     `generator` is one generator for the batch or one per row (see `_sample`)."""
     with eval_mode(policy):
         decoder = policy.decoder()
-        h, mask, pos, cache = prefill(policy, inputs, decoder)
+        visual = policy.visual_tokens(inputs.pixels)
+        h, mask, pos, cache = prefill(policy, inputs, decoder, visual)
         b = h.shape[0]
         values = policy.value(h)
         next_pos = pos[:, -1:] + 1
@@ -166,15 +170,25 @@ def act(policy: VlaPolicy, inputs: PolicyInputs, greedy: bool = False, temperatu
         dmask = torch.zeros(b, K_MAX, dtype=torch.bool, device=h.device)
         dmask[:, :N_DECISIONS] = True
         actions = [policy.grammar.decode(row) for row in tokens.cpu()]
-    return ActOutput(tokens, dmask, logps, values, actions)
+    return ActOutput(tokens, dmask, logps, values, actions, visual if policy.vision_frozen else None)
+
+
+@torch.no_grad()
+def state_values(policy: VlaPolicy, inputs: PolicyInputs) -> torch.Tensor:
+    """V(s) alone: the prefill and the value head, the values `act` returns, without decoding an
+    action (the bootstrap at a rollout cut or a truncation)."""
+    with eval_mode(policy):
+        h, *_ = prefill(policy, inputs)
+        return policy.value(h)
 
 
 def evaluate_actions(policy: VlaPolicy, inputs: PolicyInputs, tokens: torch.Tensor, mask: torch.Tensor,
-                     temperature: float = 1.0) -> EvalOutput:
-    """Teacher-forced log-probs, entropies, values and full action distributions (with grad)."""
+                     temperature: float = 1.0, visual: torch.Tensor | None = None) -> EvalOutput:
+    """Teacher-forced log-probs, entropies, values and full action distributions (with grad).
+    `visual`: the inputs' visual tokens from before (e.g. `ActOutput.visual`), else computed."""
     g = policy.grammar
     with eval_mode(policy):
-        embeds, am = prefix_embeddings(policy, inputs)
+        embeds, am = prefix_embeddings(policy, inputs, visual)
         b = embeds.shape[0]
         seq = torch.cat([embeds, policy.embed_tokens(tokens[:, : N_DECISIONS - 1])], 1)
         am = torch.cat([am, torch.ones(b, N_DECISIONS - 1, dtype=am.dtype, device=am.device)], 1)

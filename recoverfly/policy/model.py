@@ -127,6 +127,16 @@ class VlaPolicy(nn.Module):
     def num_visual_tokens(self) -> int:
         return 2 * self.cfg.vision.tokens_per_view
 
+    def visual_tokens(self, pixels: torch.Tensor) -> torch.Tensor:
+        """THE vision path: float[B, 2, 3, H, W] in [0, 1] -> the LM's visual tokens [B, V, hidden]."""
+        return self.vision(pixels)
+
+    @property
+    def vision_frozen(self) -> bool:
+        """No vision parameter trains (the LoRA RL setting): an observation's visual tokens then
+        stay the same through an update, so they can be computed once and reused."""
+        return not any(p.requires_grad for p in self.vision.parameters())
+
     def decoder(self) -> nn.Module:
         return self.backbone.get_decoder()
 

@@ -1,0 +1,32 @@
+"""Work the rollout and the update can skip: visual tokens computed once while the vision encoder
+is frozen, and the value alone from a prefill. Both are bit-identical to the full computation."""
+
+from __future__ import annotations
+
+import torch
+
+from recoverfly.policy.decode import act, evaluate_actions, state_values
+from recoverfly.policy.inputs import build_inputs
+from recoverfly.policy.model import enable_lora
+
+
+def test_the_value_of_a_prefill_is_acts_value(policy, obs):
+    inputs = build_inputs(policy, obs)
+    out = act(policy, inputs, greedy=True)
+    assert torch.equal(state_values(policy, inputs), out.values)
+
+
+def test_visual_tokens_are_kept_only_while_the_vision_encoder_is_frozen(cfg, policy, obs):
+    inputs = build_inputs(policy, obs)
+    assert not policy.vision_frozen and act(policy, inputs, greedy=True).visual is None
+    enable_lora(policy, cfg.policy.lora)
+    assert policy.vision_frozen
+    out = act(policy, inputs, generator=torch.Generator().manual_seed(0))
+    assert out.visual.shape == (len(obs), policy.num_visual_tokens, policy.backbone.config.hidden_size)
+    # the cached tokens of a batch, re-batched in another order and size, give the same update inputs
+    order = torch.tensor([2, 0, 3])
+    sub = inputs.select(order)
+    fresh = evaluate_actions(policy, sub, out.tokens[order], out.mask[order])
+    cached = evaluate_actions(policy, sub, out.tokens[order], out.mask[order], visual=out.visual[order])
+    for a, b in zip((fresh.logprobs, fresh.values, fresh.log_dists), (cached.logprobs, cached.values, cached.log_dists)):
+        assert torch.equal(a, b)
