@@ -199,8 +199,8 @@ def evaluate_cmd(
         None, "--policy", metavar="[expert|random|fixed|DIR]",
         help="a baseline or a policy checkpoint directory (default: newest of stage2, stage1, init)"
     ),
-    split: Optional[str] = typer.Option(None, "--split", metavar="[seen|unseen-map|unseen-object|all]",
-                                        help="test split(s) to evaluate"),
+    split: Optional[str] = typer.Option(None, "--split", metavar="[seen|unseen-map|unseen-object|all|val]",
+                                        help="split(s) to evaluate: all = the three test splits; val = the validation split"),
     seeds: Optional[str] = typer.Option(None, "--seeds", help="comma-separated evaluation seeds, e.g. 1,42,12345"),
     out: Optional[Path] = typer.Option(None, "--out", help="output directory (default RUN_DIR/eval/<policy>)"),
     as_json: bool = typer.Option(False, "--json", help="print metrics.json to stdout instead of a table"),

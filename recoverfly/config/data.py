@@ -62,7 +62,9 @@ class EvalConfig(Section):
     """Closed-loop evaluation protocol (TravelUAV metrics)."""
 
     seeds: tuple[int, ...] = (1, 42, 12345)
-    split: Literal["seen", "unseen-map", "unseen-object", "all"] = "all"
+    split: Literal["seen", "unseen-map", "unseen-object", "val", "all"] = Field(
+        "all", description="'all': the three test splits; 'val': the validation split (tasks of the training "
+                           "scenes, disjoint from train), for choosing settings without the test splits")
     max_episodes: int | None = Field(None, ge=1, description="cap per split, for quick looks")
     osr_mode: Literal["achieved", "commanded"] = Field(
         "achieved", description="oracle success at the positions reached (AerialVLA) or at the commanded "

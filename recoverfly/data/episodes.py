@@ -16,14 +16,18 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from recoverfly.errors import DataError
 
-Split = Literal["train", "test-seen", "test-unseen-map", "test-unseen-object"]
-SPLITS: tuple[Split, ...] = ("train", "test-seen", "test-unseen-map", "test-unseen-object")
-# CLI split names -> file split names.
-EVAL_SPLITS: dict[str, Split] = {
+Split = Literal["train", "test-seen", "test-unseen-map", "test-unseen-object", "val"]
+# Generation order; a split's index seeds its episodes, so `val` (last, added later) has a
+# stream of its own and leaves the other splits' files as they were.
+SPLITS: tuple[Split, ...] = ("train", "test-seen", "test-unseen-map", "test-unseen-object", "val")
+# CLI split names -> file split names: the three test splits (what `--split all` means).
+TEST_SPLITS: dict[str, Split] = {
     "seen": "test-seen",
     "unseen-map": "test-unseen-map",
     "unseen-object": "test-unseen-object",
 }
+# ... and the validation split: tasks of the training scenes, disjoint from train, for choosing settings.
+EVAL_SPLITS: dict[str, Split] = {**TEST_SPLITS, "val": "val"}
 
 
 class Record(BaseModel):

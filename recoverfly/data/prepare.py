@@ -1,6 +1,9 @@
 """`prepare-data`: generate the dataset (manifest + one JSONL per split) and load it validated.
 
 Counts follow the paper's long tail scaled by `data.scale` (`split_counts`, a pure function).
+A validation split (`val`, `VAL_FRACTION` of train, over the training scenes) has an RNG
+stream of its own, so adding it left every other split's file byte for byte as it was; a
+dataset written before it loads without it.
 Generation is deterministic (each episode has its own seed), written to a temporary directory
 and renamed into place; the manifest records a hash of every config value that changes the
 data, each file's sha256 and per-line hashes, so `load_dataset` refuses a stale, missing,
@@ -30,6 +33,8 @@ from recoverfly.sim.scene import scene_catalogue, get_scene
 # unseen-map scenes in styles of their own.
 GENERATOR_VERSION = 3
 MANIFEST = "manifest.json"
+VAL_FRACTION = 0.05  # val tasks per training task, at every scale
+NO_VAL = "dataset has no val split; rerun prepare-data --force"
 
 
 # -- counts ----------------------------------------------------------------------------------
@@ -44,16 +49,19 @@ def split_counts(data: DataConfig) -> dict[Split, dict[str, int]]:
 
     Train: every training scene gets its long-tail count (common then rare) scaled. Test-seen
     and test-unseen-object spread over the training scenes, test-unseen-map over the unseen-map
-    scenes, as evenly as possible (earlier scenes take the remainder).
+    scenes, as evenly as possible (earlier scenes take the remainder); val, `VAL_FRACTION` of
+    the training episodes, spreads over the training scenes as test-seen does.
     """
     scenes = scene_catalogue(data)
     train = [s.scene_id for s in scenes if s.role == "train"]
     unseen = [s.scene_id for s in scenes if s.role == "unseen-map"]
     tail = (*data.common_counts, *data.rare_counts)
     out: dict[Split, dict[str, int]] = {"train": {sid: scaled(c, data.scale) for sid, c in zip(train, tail)}}
-    for split, total, ids in (("test-seen", data.test_seen, train), ("test-unseen-map", data.test_unseen_map, unseen),
-                              ("test-unseen-object", data.test_unseen_object, train)):
-        n = scaled(total, data.scale)
+    n_val = scaled(sum(out["train"].values()), VAL_FRACTION)
+    for split, n, ids in (("test-seen", scaled(data.test_seen, data.scale), train),
+                          ("test-unseen-map", scaled(data.test_unseen_map, data.scale), unseen),
+                          ("test-unseen-object", scaled(data.test_unseen_object, data.scale), train),
+                          ("val", n_val, train)):
         q, r = divmod(n, len(ids))
         out[split] = {sid: q + (i < r) for i, sid in enumerate(ids) if q + (i < r) > 0}
     return out
@@ -91,21 +99,35 @@ def config_hash(cfg) -> str:
 
 # -- generation --------------------------------------------------------------------------------
 
-def generate_split(cfg, split: Split, progress=None, task=None) -> list[EpisodeRecord]:
-    """All episodes of one split, in scene order."""
+def task_key(rec: EpisodeRecord) -> tuple:
+    """What makes two tasks the same task: the scene and where the target stands."""
+    return rec.scene, rec.target.position
+
+
+def generate_split(cfg, split: Split, progress=None, task=None, exclude: frozenset = frozenset()) -> list[EpisodeRecord]:
+    """All episodes of one split, in scene order; an episode whose `task_key` is in `exclude`
+    (val: the training tasks) is drawn again from a stream of its own."""
     data = cfg.data
     counts = split_counts(data)[split]
     split_index = SPLITS.index(split)
     categories = UNSEEN_CATEGORIES if split == "test-unseen-object" else TRAIN_CATEGORIES
-    want_easy = _easy_flags(sum(counts.values()), data.easy_fraction[split_index], data.seed, split_index)
+    easy_share = data.easy_fraction[SPLITS.index("test-seen") if split == "val" else split_index]
+    want_easy = _easy_flags(sum(counts.values()), easy_share, data.seed, split_index)
     scene_index = {s.scene_id: i for i, s in enumerate(scene_catalogue(data))}
     out: list[EpisodeRecord] = []
     for sid, n in counts.items():
         sampler = SceneSampler(get_scene(sid, data), data, cfg.sim, cfg.events)
         for k in range(n):
-            rng = np.random.default_rng(np.random.SeedSequence([data.seed, split_index, scene_index[sid], k]))
+            seq = [data.seed, split_index, scene_index[sid], k]
             want = "easy" if want_easy[len(out)] else "hard"
-            out.append(sampler.sample(rng, f"{split}-{sid}-{k:05d}", split, categories, want))
+            rec = sampler.sample(np.random.default_rng(np.random.SeedSequence(seq)), f"{split}-{sid}-{k:05d}",
+                                 split, categories, want)
+            redraw = 0
+            while task_key(rec) in exclude:
+                redraw += 1
+                rec = sampler.sample(np.random.default_rng(np.random.SeedSequence([*seq, redraw])), rec.id,
+                                     split, categories, want)
+            out.append(rec)
             if progress is not None:
                 progress.advance(task)
     return out
@@ -147,7 +169,15 @@ def _up_to_date(out: Path, cfg) -> bool:
         return False
     if manifest.get("config_hash") != config_hash(cfg):
         return False
-    return all((out / s["file"]).is_file() for s in manifest.get("splits", {}).values())
+    splits = manifest.get("splits", {})
+    if any(split not in splits for split in SPLITS):  # written before val existed: add it
+        return False
+    return all((out / s["file"]).is_file() for s in splits.values())
+
+
+def _exclude(split: Split, done: dict[Split, list[EpisodeRecord]]) -> frozenset:
+    """The tasks a split must not repeat: val none of train's."""
+    return frozenset(task_key(r) for r in done["train"]) if split == "val" else frozenset()
 
 
 def prepare_data(cfg, out: Path | None = None, force: bool = False, progress: bool = True) -> Path:
@@ -171,10 +201,10 @@ def prepare_data(cfg, out: Path | None = None, force: bool = False, progress: bo
                           console=stderr_console()) as bar:
                 task = bar.add_task("episodes", total=total)
                 for split in SPLITS:
-                    episodes[split] = generate_split(cfg, split, bar, task)
+                    episodes[split] = generate_split(cfg, split, bar, task, _exclude(split, episodes))
         else:
             for split in SPLITS:
-                episodes[split] = generate_split(cfg, split)
+                episodes[split] = generate_split(cfg, split, exclude=_exclude(split, episodes))
         for split, recs in episodes.items():
             write_jsonl(tmp / f"{split}.jsonl", recs)
         manifest = _manifest(cfg, tmp, episodes)
@@ -203,6 +233,8 @@ class Dataset:
     def split(self, name: str) -> list[EpisodeRecord]:
         """Episodes of a split; accepts file names (test-seen) and CLI names (seen)."""
         key = EVAL_SPLITS.get(name, name)
+        if key == "val" and key not in self.episodes:
+            raise DataError(f"{self.path}: {NO_VAL}")
         if key not in self.episodes:
             raise DataError(f"unknown split {name!r}; splits: {', '.join(self.episodes)}")
         return self.episodes[key]
@@ -240,6 +272,8 @@ def load_dataset(cfg, path: Path | None = None) -> Dataset:
                         "run `recoverfly prepare-data --force` to rebuild it for this config")
     episodes: dict[str, list[EpisodeRecord]] = {}
     for split in SPLITS:
+        if split == "val" and split not in splits:
+            continue  # a dataset written before val existed: everything else still loads
         if split not in splits:
             raise DataError(f"{mpath}: split {split!r} is missing from the manifest")
         entry = splits[split]

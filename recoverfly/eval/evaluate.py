@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from recoverfly.config import RecoverflyConfig
-from recoverfly.data.episodes import EVAL_SPLITS
+from recoverfly.data.episodes import EVAL_SPLITS, TEST_SPLITS
 from recoverfly.errors import DataError, UserError
 from recoverfly.eval.agents import BASELINES, Agent, make_agent
 from recoverfly.eval.runner import episode_rules, run_jobs
@@ -28,7 +28,8 @@ class EvalResult:
 
 
 def eval_splits(cfg: RecoverflyConfig) -> list[str]:
-    return list(EVAL_SPLITS) if cfg.eval.split == "all" else [cfg.eval.split]
+    """`all` is the three test splits (the paper's tables); `val` is asked for by name."""
+    return list(TEST_SPLITS) if cfg.eval.split == "all" else [cfg.eval.split]
 
 
 def protocol_hash(cfg: RecoverflyConfig) -> str:
@@ -115,11 +116,13 @@ def evaluate(
     from recoverfly.eval.metrics import aggregate, write_metrics
 
     dataset = load_dataset(cfg)
+    splits = eval_splits(cfg)
+    for split in splits:  # a split the dataset lacks (val of an older one) fails before anything is written
+        dataset.split(EVAL_SPLITS[split])
     agent = agent or make_agent(cfg, policy)
     out_dir = Path(out) if out else cfg.run_dir / "eval" / agent.name
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg.save(out_dir)
-    splits = eval_splits(cfg)
     seeds = list(cfg.eval.seeds)
     _check_meta(
         out_dir,

@@ -27,14 +27,15 @@ from typing import Any, Iterable, Mapping, Sequence
 
 from recoverfly.errors import DataError
 
-EVAL_SPLIT_NAMES: tuple[str, ...] = ("seen", "unseen-map", "unseen-object")
+TEST_SPLIT_NAMES: tuple[str, ...] = ("seen", "unseen-map", "unseen-object")  # the paper's tables, `--split all`
+EVAL_SPLIT_NAMES: tuple[str, ...] = (*TEST_SPLIT_NAMES, "val")
 SUBSETS: tuple[str, ...] = ("full", "easy", "hard")
 METRIC_KEYS: tuple[str, ...] = ("NE", "SR", "OSR", "SPL")
 RESULT_KEYS: tuple[str, ...] = (
     "episode_id", "split", "scene", "difficulty", "seed", "success", "oracle_success",
     "ne", "path_length", "gt_length", "steps", "termination",
 )
-_SPLIT_ALIASES = {f"test-{name}": name for name in EVAL_SPLIT_NAMES}
+_SPLIT_ALIASES = {f"test-{name}": name for name in TEST_SPLIT_NAMES}
 
 
 def canonical_split(name: str) -> str:

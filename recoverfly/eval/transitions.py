@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping, Sequence
 
-from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, canonical_split, check_results
+from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, TEST_SPLIT_NAMES, canonical_split, check_results
 
 
 def transitions_from_counts(ss: int, sf: int, fs: int, ff: int) -> dict[str, Any]:
@@ -50,12 +50,14 @@ def paired_transitions(
 def transitions_by_split(
     baseline_results: Sequence[Mapping[str, Any]], new_results: Sequence[Mapping[str, Any]]
 ) -> dict[str, dict[str, Any]]:
-    """Per evaluation split (present in either input) plus "all" over every split."""
+    """Per evaluation split (present in either input) plus "all" over the three test splits
+    (val, when there, is its own row and not part of "all")."""
     out: dict[str, dict[str, Any]] = {}
     for split in EVAL_SPLIT_NAMES:
         b = [r for r in baseline_results if canonical_split(r["split"]) == split]
         a = [r for r in new_results if canonical_split(r["split"]) == split]
         if b or a:
             out[split] = paired_transitions(b, a)
-    out["all"] = paired_transitions(baseline_results, new_results)
+    tests = lambda rs: [r for r in rs if canonical_split(r["split"]) in TEST_SPLIT_NAMES]
+    out["all"] = paired_transitions(tests(baseline_results), tests(new_results))
     return out

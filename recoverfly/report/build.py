@@ -22,7 +22,7 @@ from typing import Any, Iterable, Sequence
 from rich.text import Text
 
 from recoverfly.errors import DataError, MissingPrerequisite, UserError
-from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, read_episode_results, read_jsonl, read_metrics
+from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, TEST_SPLIT_NAMES, read_episode_results, read_jsonl, read_metrics
 from recoverfly.eval.transitions import transitions_by_split
 from recoverfly.report import figures
 from recoverfly.report.render import FORMATS, atomic_write_text, to_markdown, to_rich, write_table
@@ -141,7 +141,7 @@ def main_section(run_dir: Path, prefix: str = "", seeds: Seeds = None) -> Sectio
             if prefix:
                 table.name, table.title = f"{prefix}_{table.name}", f"{table.title} ({prefix})"
             section.tables.append(table)
-        else:
+        elif split in TEST_SPLIT_NAMES:  # val only where it was evaluated
             section.notes.append(f"no {split} results in {eval_dir}")
     return section
 
@@ -243,7 +243,7 @@ def replay_section(run_dirs: Sequence[Path], fig_dir: Path | None = None) -> Sec
         by_split: dict[str, Any] = transitions_by_split(base_eps, new_eps)
         notes.append(f"Baseline episodes: {base.episodes}; new episodes: {new.episodes}")
     else:
-        by_split = {s: None for s in (*EVAL_SPLIT_NAMES, "all")}
+        by_split = {s: None for s in (*TEST_SPLIT_NAMES, "all")}
     title = f"Paired outcome transitions: {base.label} → {new.label}"
     table = _named(replay_table(by_split, title, notes), {"study": name})
     section = Section(f"Failure replay ({base.episodes.parent} → {new.episodes.parent})", [table])

@@ -11,10 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, Literal, Mapping, Sequence
 
-from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, over_seeds
+from recoverfly.eval.metrics import TEST_SPLIT_NAMES, over_seeds
 
 Better = Literal["higher", "lower"]
-SPLIT_LABELS = {"seen": "Seen", "unseen-map": "Unseen Map", "unseen-object": "Unseen Object"}
+SPLIT_LABELS = {"seen": "Seen", "unseen-map": "Unseen Map", "unseen-object": "Unseen Object", "val": "Val"}
+
 SUBSET_LABELS = {"full": "Full", "easy": "Easy", "hard": "Hard"}
 METRIC_BETTER: dict[str, Better] = {"NE": "lower", "SR": "higher", "OSR": "higher", "SPL": "higher"}
 ARROWS = {"lower": "↓", "higher": "↑"}
@@ -213,7 +214,8 @@ def main_table(split: str, entries: Sequence[Entry], seeds: Sequence[str] | None
         for metric, better in METRIC_BETTER.items():
             columns.append(Column(f"{subset}.{metric}", f"{metric}{ARROWS[better]}", sub_label, better))
     ref = split_ref(entries, split, seeds)
-    table = Table(f"main_{split}", f"Comparison on the Test {SPLIT_LABELS[split]} set", columns)
+    where = "the Validation set" if split == "val" else f"the Test {SPLIT_LABELS[split]} set"
+    table = Table(f"main_{split}", f"Comparison on {where}", columns)
     for e in entries:
         block, note = _split_state(e, split, ref)
         cells = [Cell(e.label)]
@@ -239,23 +241,29 @@ def full_sr(entry: Entry, split: str, ref: SplitRef) -> tuple[float | None, floa
     return full.get("SR"), (full.get("SR_std") if _seed_count(block) > 1 else None), note
 
 
-def _sr_columns(group: str = "") -> list[Column]:
-    cols = [Column(s, SPLIT_LABELS[s], group, "higher") for s in EVAL_SPLIT_NAMES]
-    return cols + [Column("avg", "Avg.", group, "higher")]
+def _sr_columns(splits: Sequence[str], group: str = "") -> list[Column]:
+    """A column per test split, Avg. over them, then Val when `splits` has it."""
+    cols = [Column(s, SPLIT_LABELS[s], group, "higher") for s in TEST_SPLIT_NAMES]
+    return cols + [Column("avg", "Avg.", group, "higher")] + [
+        Column(s, SPLIT_LABELS[s], group, "higher") for s in splits if s not in TEST_SPLIT_NAMES]
 
 
 def _sr_row(entry: Entry, refs: Mapping[str, SplitRef], base: list[float | None] | None):
-    """SR cells (mean ± std) per split + unweighted Avg. (None unless every split is there;
-    no std), and notes."""
+    """SR cells (mean ± std) per test split + unweighted Avg. over them (None unless every test
+    split is there; no std), then val if `refs` has it, and notes (the order of `_sr_columns`)."""
     values, stds, notes = [], [], []
-    for split in EVAL_SPLIT_NAMES:
+    splits = [*TEST_SPLIT_NAMES, "avg", *(s for s in refs if s not in TEST_SPLIT_NAMES)]
+    for split in splits:
+        if split == "avg":
+            tests = values[:len(TEST_SPLIT_NAMES)]
+            values.append(sum(tests) / len(tests) if all(v is not None for v in tests) else None)
+            stds.append(None)
+            continue
         value, std, note = full_sr(entry, split, refs[split])
         values.append(value)
         stds.append(std)
         if note and note not in notes:
             notes.append(note)
-    values.append(sum(values) / len(values) if all(v is not None for v in values) else None)
-    stds.append(None)
     cells = []
     for i, v in enumerate(values):
         delta = None
@@ -265,9 +273,15 @@ def _sr_row(entry: Entry, refs: Mapping[str, SplitRef], base: list[float | None]
     return values, cells, ("; ".join(notes) or None)
 
 
+def table_splits(entries: Sequence[Entry]) -> tuple[str, ...]:
+    """The test splits, then `val` where any entry was evaluated on it (never in Avg.)."""
+    has_val = any(e.metrics and "val" in e.metrics for e in entries)
+    return (*TEST_SPLIT_NAMES, "val") if has_val else TEST_SPLIT_NAMES
+
+
 def _refs_by_split(entries: Sequence[Entry], seeds: Sequence[int | str] | None) -> dict[str, SplitRef]:
     """What every row must cover per split: the given seeds, else all seeds any entry evaluated."""
-    return {s: split_ref(entries, s, seeds) for s in EVAL_SPLIT_NAMES}
+    return {s: split_ref(entries, s, seeds) for s in table_splits(entries)}
 
 
 def _sr_seeds_note(refs: Mapping[str, SplitRef]) -> str:
@@ -320,8 +334,8 @@ def ablation_table(init: Entry, variants: Sequence[Entry], components: Sequence[
     """
     columns = [Column("id", "ID", align="left")]
     columns += [Column(f"c.{k}", component_label(k), "Framework Components", align="center") for k in components]
-    columns += _sr_columns("Success Rate (%)")
     refs = _refs_by_split([init, *variants], seeds)
+    columns += _sr_columns(list(refs), "Success Rate (%)")
     table = Table("ablations", "Incremental ablation (full-split SR, %)", columns)
 
     def checks(v: Entry | None) -> list[Cell]:
@@ -339,9 +353,9 @@ def sampling_table(entries: Sequence[Entry], seeds: Sequence[str] | None = None,
 
     With `init`, the initial policy heads the table (unranked) and every strategy shows its
     change against it, as in the ablation table."""
-    table = Table("sampling", "Scene-sampling strategies (full-split SR, %)",
-                  [Column("strategy", "Sampling Strategy", align="left")] + _sr_columns())
     refs = _refs_by_split([e for e in (init, *entries) if e is not None], seeds)
+    table = Table("sampling", "Scene-sampling strategies (full-split SR, %)",
+                  [Column("strategy", "Sampling Strategy", align="left")] + _sr_columns(list(refs)))
     _sr_rows(table, init, entries, refs)
     return rank_columns(table)
 
@@ -352,7 +366,7 @@ def ppo_table(entries: Sequence[Entry], seeds: Sequence[str] | None = None) -> T
     columns += [Column(f"v{i}", e.label, better="higher") for i, e in enumerate(entries)]
     table = Table("ppo", "Full-split SR (%) of sequence- vs token-level PPO", columns)
     refs = _refs_by_split(entries, seeds)
-    for split in EVAL_SPLIT_NAMES:
+    for split in refs:
         cells = [Cell(SPLIT_LABELS[split])]
         for e in entries:
             value, std, note = full_sr(e, split, refs[split])
@@ -380,7 +394,7 @@ def replay_table(by_split: Mapping[str, Mapping[str, Any] | None], title: str, n
         Column("delta_sr_pp", "ΔSR (pp)", g2, signed=True),
     ]
     table = Table("replay", title, columns, notes=list(notes))
-    labels = {**SPLIT_LABELS, "all": "All Splits"}
+    labels = {**{s: SPLIT_LABELS[s] for s in TEST_SPLIT_NAMES}, "all": "All Splits", "val": SPLIT_LABELS["val"]}
     for split, label in labels.items():
         if split not in by_split:
             continue

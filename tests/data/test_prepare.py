@@ -50,7 +50,15 @@ def test_small_scales_keep_every_scene_and_the_shape(scale):
 def test_default_preset_trains_on_10_percent_and_tests_on_5_percent():
     counts = split_counts(load_config("default").data)
     assert {split: sum(c.values()) for split, c in counts.items()} == {
-        "train": 791, "test-seen": 71, "test-unseen-map": 48, "test-unseen-object": 32}
+        "train": 791, "test-seen": 71, "test-unseen-map": 48, "test-unseen-object": 32, "val": 40}
+
+
+@pytest.mark.parametrize("preset, scale, train, val", [("paper", 1.0, 7922, 396), ("paper", 0.1, 791, 40),
+                                                       ("paper", 0.05, 397, 20), ("tiny", 0.01, 82, 4)])
+def test_val_is_5_percent_of_train_over_the_training_scenes(preset, scale, train, val):
+    counts = split_counts(load_config(preset, {"data.scale": scale}).data)
+    assert (sum(counts["train"].values()), sum(counts["val"].values())) == (train, val)
+    assert set(counts["val"]) <= set(counts["train"])
 
 
 def test_start_heading_spread(tmp_path):
@@ -82,9 +90,9 @@ def test_splits_are_disjoint_and_match_the_manifest(built):
     ds = load_dataset(cfg)
     roles = ds.scene_roles()
     assert {r.scene for r in ds.split("train")} == {s for s, role in roles.items() if role == "train"}
-    assert all(roles[r.scene] == "train" for r in ds.split("seen") + ds.split("unseen-object"))
+    assert all(roles[r.scene] == "train" for r in ds.split("seen") + ds.split("unseen-object") + ds.split("val"))
     assert all(roles[r.scene] == "unseen-map" for r in ds.split("unseen-map"))
-    for split in ("train", "test-seen", "test-unseen-map"):
+    for split in ("train", "test-seen", "test-unseen-map", "val"):
         for r in ds.split(split):
             assert r.split == split
             assert {r.target.category, *(d.category for d in r.distractors)} <= set(TRAIN_CATEGORIES)
@@ -199,3 +207,50 @@ def test_hand_edited_file_refused(built, tmp_path):
     path.write_text("\n".join(lines) + "\n")
     with pytest.raises(DataError, match=r"test-unseen-map\.jsonl: line 2: difficulty"):
         load_dataset(cfg)
+
+
+# -- the validation split ----------------------------------------------------------------------
+
+def test_val_tasks_are_not_training_tasks(built):
+    cfg, _ = built
+    ds = load_dataset(cfg)
+    val = ds.split("val")
+    assert val and {r.split for r in val} == {"val"}
+    assert not {prep.task_key(r) for r in val} & {prep.task_key(r) for r in ds.split("train")}
+    assert not {r.id for r in val} & {r.id for r in ds.split("train")}
+
+
+def test_a_val_draw_that_repeats_an_excluded_task_is_drawn_again(built):
+    cfg, _ = built
+    first = load_dataset(cfg).split("val")
+    again = generate_split(cfg, "val", exclude=frozenset(prep.task_key(r) for r in first))
+    assert [r.id for r in again] == [r.id for r in first]
+    assert not {prep.task_key(r) for r in again} & {prep.task_key(r) for r in first}
+
+
+def test_the_val_split_left_every_other_file_byte_identical(tiny_run):
+    """sha256 of the tiny preset's files written before the val split existed (generator v3)."""
+    _, cfg = tiny_run
+    before = {
+        "train": "644735bf16005a2735ee74013e009e7b707a9d3e56075bed6995ee9ed8f8d402",
+        "test-seen": "84a9c05af39b747ef84089102063ae4d7c3a3acbea1ac7184f7fac322e365e3b",
+        "test-unseen-map": "7b1a8967efcfb4f231d411fad3eb0473f1a97fd2e25c2d6fbe331c26003180b4",
+        "test-unseen-object": "f0d5cd1377089725047ea959e69f4eb48d88d7674582d0034575b0c604d9431d",
+    }
+    assert {s: prep._sha256(cfg.data_dir / f"{s}.jsonl") for s in before} == before
+    assert load_dataset(cfg).manifest["splits"]["val"]["count"] == 4
+
+
+def test_a_dataset_without_val_still_loads_and_prepare_data_adds_it(built, tmp_path):
+    cfg, dst = _copy(built, tmp_path)
+    manifest = json.loads((dst / "manifest.json").read_text())
+    del manifest["splits"]["val"]
+    (dst / "manifest.json").write_text(json.dumps(manifest))
+    os.remove(dst / "val.jsonl")
+    ds = load_dataset(cfg)  # a dataset written before val existed
+    assert ds.split("seen") and "val" not in ds.episodes
+    with pytest.raises(DataError, match="dataset has no val split; rerun prepare-data --force"):
+        ds.split("val")
+    train = (dst / "train.jsonl").read_bytes()
+    prepare_data(cfg, progress=False)  # not up to date without val: written again, val added
+    assert load_dataset(cfg).split("val") and (dst / "train.jsonl").read_bytes() == train
