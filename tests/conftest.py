@@ -34,3 +34,11 @@ def tiny_run(tmp_path_factory):
     prepare_data(cfg, progress=False)
     pretrain(cfg, progress=False)
     return overrides, cfg
+
+
+@pytest.fixture(scope="session")
+def tiny_vlms(tmp_path_factory):
+    """{"llava": dir, "idefics3": dir}: tiny VLMs saved locally once per session (tests/vlm_fixtures.py)."""
+    from vlm_fixtures import make_tiny_vlms
+
+    return make_tiny_vlms(tmp_path_factory.mktemp("tiny-vlms"))

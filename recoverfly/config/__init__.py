@@ -10,7 +10,7 @@ import difflib
 import hashlib
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import Field, ValidationError, model_validator
@@ -32,7 +32,10 @@ class RunConfig(Section):
 
     dir: str | None = Field(None, description="run directory; default runs/<preset>")
     seed: int = 0
-    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1, ...")
+    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1, ... (under torchrun: each rank's LOCAL_RANK GPU)")
+    dtype: Literal["float32", "bfloat16"] = Field(
+        "float32", description="bfloat16: a loaded backbone stored in bf16 and forwards autocast on CUDA; "
+                               "log-probs, KL and the value head stay fp32")
     threads: int | None = Field(None, ge=1, description="torch CPU threads; None keeps torch's choice")
     num_workers: int = Field(0, ge=0, description="env worker processes for evaluation and rollouts; 0 = in-process")
     tensorboard: bool = Field(False, description="also write training scalars for TensorBoard (needs `tensorboard`)")

@@ -10,9 +10,12 @@ from recoverfly.config.base import Section
 
 
 class BackboneConfig(Section):
-    """A Llama-family causal LM built from config (or loaded from `path`)."""
+    """A Llama-family causal LM built from config, or a local causal LM / vision-language model at `path`."""
 
-    path: str | None = Field(None, description="local AutoModelForCausalLM checkpoint to load")
+    path: str | None = Field(None, description="local Hugging Face model directory to load (no hub download)")
+    kind: Literal["auto", "causal_lm", "vlm"] = Field(
+        "auto", description="what `path` holds: causal_lm (AutoModelForCausalLM, behind the built-in vision encoder), "
+                            "vlm (AutoModelForImageTextToText: its own vision tower and processor), auto: from its config")
     hidden_size: int = Field(128, ge=8)
     num_layers: int = Field(2, ge=1)
     num_heads: int = Field(4, ge=1)
@@ -22,7 +25,7 @@ class BackboneConfig(Section):
 
 
 class VisionConfig(Section):
-    """Small patch/conv encoder + projector: a few visual tokens per view."""
+    """Small patch/conv encoder + projector: a few visual tokens per view (built-in encoder only)."""
 
     channels: int = Field(32, ge=4)
     tokens_per_view: int = Field(4, ge=1)
@@ -32,7 +35,10 @@ class LoraConfig(Section):
     r: int = Field(8, ge=1)
     alpha: int = Field(16, ge=1)
     dropout: float = Field(0.0, ge=0, lt=1)
-    target_modules: tuple[str, ...] = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+    target_modules: tuple[str, ...] | Literal["all-linear"] = Field(
+        ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"),
+        description="names of the language model's linear layers to adapt, or all-linear; when the default names "
+                    "match none (e.g. GPT-2), peft's defaults for the architecture are used")
 
 
 class PolicyConfig(Section):
@@ -46,6 +52,11 @@ class PolicyConfig(Section):
         True, description="value head reads a detached hidden state, so the value loss never moves the policy"
     )
     attn_implementation: Literal["sdpa", "eager"] = Field("sdpa", description="attention kernel of a built backbone")
+    action_tokens: Literal["add", "reuse_tail"] = Field(
+        "add", description="add: new tokens, embedding rows initialised to the mean of the existing ones; "
+                           "reuse_tail: the tokenizer's last ordinary tokens become the action tokens (OpenVLA)")
+    freeze_vision_tower: bool = Field(True, description="a VLM backbone's vision tower stays frozen (its projector trains)")
+    gradient_checkpointing: bool = Field(False, description="recompute the LM's activations in backward (big backbones)")
 
 
 class BCConfig(Section):

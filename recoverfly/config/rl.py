@@ -32,6 +32,9 @@ class PPOConfig(Section):
     schedule_decay: float = Field(0.01, ge=0, le=1)
     level: Literal["token", "sequence"] = "token"
     finetune: Literal["lora", "full"] = "lora"
+    adapter: Literal["continue", "fresh"] = Field(
+        "continue", description="with finetune=lora and a start checkpoint that carries an unmerged adapter: continue "
+                                "it (the paper, App. A.2; the reference is its frozen copy) or merge it and add a fresh one")
     fresh_fraction: float | None = Field(
         None, gt=0, le=10,
         description="cap on fresh tasks over both stages as a share of the training set (paper 0.25); "

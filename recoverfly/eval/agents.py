@@ -102,14 +102,14 @@ class PolicyAgent:
         import torch
 
         from recoverfly.policy.checkpoint import load_policy
+        from recoverfly.policy.device import check_device
         from recoverfly.rl.loop import configure_torch
-
         from recoverfly.rl.trainer import fingerprint
 
         self.name = name or checkpoint.name
         self.fingerprint = fingerprint(checkpoint)  # which training produced it: stale results are refused
         configure_torch(cfg.run.threads)
-        self._policy = load_policy(checkpoint, cfg, device=cfg.run.device)
+        self._policy = load_policy(checkpoint, cfg, device=check_device(cfg.run.device))
         self._policy.eval()
         self._greedy = cfg.eval.greedy
         self._temperature = cfg.eval.temperature

@@ -58,7 +58,9 @@ def bench_policy(cfg: Any, batches: Sequence[int] = (1, 8, 16, 32), repeats: int
     """ms per policy step for each batch size, ours vs generate(), and greedy agreement."""
     if cfg.run.threads:
         torch.set_num_threads(cfg.run.threads)
-    device = torch.device(cfg.run.device)
+    from recoverfly.policy.device import check_device
+
+    device = torch.device(check_device(cfg.run.device))
     policy = build_policy(cfg, _prompts(), seed=cfg.run.seed).to(device).eval()
     n_params = sum(p.numel() for p in policy.parameters())
     rows: dict[str, dict[str, Any]] = {}

@@ -5,6 +5,7 @@ Layout:
 model.safetensors      every tensor of VlaPolicy (backbone incl. a live LoRA adapter, vision, value head)
 backbone_config.json   the LM's own config (the architecture is rebuilt from it, not from the path)
 tokenizer/             save_pretrained of the tokenizer (action tokens included)
+image_processor/       a VLM backbone's own image processor (only when it has one)
 grammar.json           action ranges, n_bins, token ids
 policy.json            the resolved cfg.policy, the live adapter's LoRA config (or null)
 extra.json             caller's metadata (stage, update, ...)
@@ -31,11 +32,14 @@ from recoverfly.errors import CheckpointError
 from recoverfly.io import temp_dir_beside
 from recoverfly.policy.actions import ActionGrammar
 from recoverfly.policy.model import VlaPolicy, enable_lora
+from recoverfly.policy.device import torch_dtype
 from recoverfly.policy.tokenizer import bind_grammar, load_tokenizer
+from recoverfly.policy.vlm import is_vlm_config, load_image_processor, vlm_from_config
 
 FORMAT = "recoverfly-policy/1"
 FILES = ("model.safetensors", "backbone_config.json", "grammar.json", "policy.json", "extra.json", "tokenizer")
-ARCH_KEYS = ("backbone", "vision", "value_hidden", "value_detach")
+ARCH_KEYS = ("backbone", "vision", "value_hidden", "value_detach", "action_tokens")
+IMAGE_PROCESSOR_DIR = "image_processor"  # a VLM backbone's own, when it has one
 
 
 def _write_json(path: Path, data: Any) -> None:
@@ -47,10 +51,14 @@ def save_policy(policy: VlaPolicy, directory: str | Path, extra: dict[str, Any] 
     final = Path(directory)
     tmp = temp_dir_beside(final)
     try:
-        state = {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()}  # clone: tied weights
+        skip = f".{policy.reference_adapter}." if policy.reference_adapter else None  # the frozen copy stays out
+        state = {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()  # clone: tied weights
+                 if skip is None or skip not in k}
         save_file(state, str(tmp / "model.safetensors"), metadata={"format": FORMAT})
         _write_json(tmp / "backbone_config.json", policy.backbone.config.to_dict())
         policy.tokenizer.save_pretrained(str(tmp / "tokenizer"))
+        if policy.image_processor is not None:
+            policy.image_processor.save_pretrained(str(tmp / IMAGE_PROCESSOR_DIR))
         _write_json(tmp / "grammar.json", policy.grammar.to_dict())
         _write_json(tmp / "policy.json", {
             "format": FORMAT,
@@ -113,19 +121,29 @@ def load_policy(directory: str | Path, cfg: Any, device: str | torch.device = "c
             f"yaw {list(saved_grammar.ranges.yaw)}; this config (sim.actions) differs"
         )
     now = cfg.policy.model_dump(mode="json")
-    diff = [k for k in ARCH_KEYS if meta["policy"].get(k) != now.get(k)]
+    try:  # keys added since the checkpoint was written take their defaults
+        then = type(cfg.policy).model_validate(meta["policy"]).model_dump(mode="json")
+    except ValueError:
+        then = meta["policy"]
+    for side in (now, then):
+        side["backbone"] = {k: v for k, v in side.get("backbone", {}).items() if k != "kind"}  # the saved model decides
+    diff = [k for k in ARCH_KEYS if then.get(k) != now.get(k)]
     if diff:
         k = diff[0]
-        raise CheckpointError(f"policy checkpoint {str(d)!r}: policy.{k} = {meta['policy'].get(k)} there, {now.get(k)} in this config")
+        raise CheckpointError(f"policy checkpoint {str(d)!r}: policy.{k} = {then.get(k)} there, {now.get(k)} in this config")
     tokenizer = load_tokenizer(d / "tokenizer")
-    grammar = bind_grammar(saved_grammar, tokenizer)
+    grammar = bind_grammar(saved_grammar, tokenizer, cfg.policy.action_tokens)
     if grammar.token_ids != saved_grammar.token_ids:
         raise CheckpointError(f"policy checkpoint {str(d)!r}: tokenizer ids do not match grammar.json")
     model_type = backbone_cfg.pop("model_type", "llama")
     lm_config = AutoConfig.for_model(model_type, **backbone_cfg)
     lm_config._attn_implementation = cfg.policy.attn_implementation
-    backbone = AutoModelForCausalLM.from_config(lm_config)
-    policy = VlaPolicy(cfg.policy, tokenizer, grammar, backbone=backbone)
+    vlm = is_vlm_config(lm_config)
+    backbone = vlm_from_config(lm_config) if vlm else AutoModelForCausalLM.from_config(lm_config)
+    processor = load_image_processor(d / IMAGE_PROCESSOR_DIR) if vlm and (d / IMAGE_PROCESSOR_DIR).is_dir() else None
+    dtype = cfg.run.dtype
+    policy = VlaPolicy(cfg.policy, tokenizer, grammar, backbone=backbone.to(torch_dtype(dtype)), image_processor=processor,
+                       dtype=dtype)
     if meta.get("lora") is not None:
         enable_lora(policy, LoraConfig.model_validate(meta["lora"]))
     state = load_file(str(d / "model.safetensors"))

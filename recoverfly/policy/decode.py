@@ -4,7 +4,8 @@ Every action probability (sampling, behaviour log-probs, PPO update, entropy, ex
 through `masked_log_probs`: fp32 logits over the action vocabulary, divided by the
 temperature, non-grammatical entries filled with `finfo.min` (not -inf, so entropies never
 hit 0 * -inf), log-softmax. All forwards run with the module in eval mode (dropout off,
-LoRA dropout included).
+LoRA dropout included) and under the policy's precision (bf16 autocast on CUDA with
+`run.dtype: bfloat16`; the logits are cast to fp32 before the log-softmax).
 
 Sequence layout: `[visual tokens][left padding][BOS prompt Action:][action tokens]`. The
 padding of the text sits after the visual tokens, but it is masked out and position ids are
@@ -144,7 +145,7 @@ def act(policy: VlaPolicy, inputs: PolicyInputs, greedy: bool = False, temperatu
     """One policy step for a batch: prefill with KV cache, then the action tokens under the grammar.
 
     `generator` is one generator for the batch or one per row (see `_sample`)."""
-    with eval_mode(policy):
+    with eval_mode(policy), policy.precision():
         decoder = policy.decoder()
         visual = policy.visual_tokens(inputs.pixels)
         h, mask, pos, cache = prefill(policy, inputs, decoder, visual)
@@ -177,7 +178,7 @@ def act(policy: VlaPolicy, inputs: PolicyInputs, greedy: bool = False, temperatu
 def state_values(policy: VlaPolicy, inputs: PolicyInputs) -> torch.Tensor:
     """V(s) alone: the prefill and the value head, the values `act` returns, without decoding an
     action (the bootstrap at a rollout cut or a truncation)."""
-    with eval_mode(policy):
+    with eval_mode(policy), policy.precision():
         h, *_ = prefill(policy, inputs)
         return policy.value(h)
 
@@ -187,7 +188,7 @@ def evaluate_actions(policy: VlaPolicy, inputs: PolicyInputs, tokens: torch.Tens
     """Teacher-forced log-probs, entropies, values and full action distributions (with grad).
     `visual`: the inputs' visual tokens from before (e.g. `ActOutput.visual`), else computed."""
     g = policy.grammar
-    with eval_mode(policy):
+    with eval_mode(policy), policy.precision():
         embeds, am = prefix_embeddings(policy, inputs, visual)
         b = embeds.shape[0]
         seq = torch.cat([embeds, policy.embed_tokens(tokens[:, : N_DECISIONS - 1])], 1)
@@ -231,7 +232,7 @@ class GrammarLogitsProcessor(LogitsProcessor):
 @torch.no_grad()
 def generate_tokens(policy: VlaPolicy, inputs: PolicyInputs, greedy: bool = True, temperature: float = 1.0) -> torch.Tensor:
     """Action tokens via `transformers.generate()` with the grammar processor ([B, K], pad-filled)."""
-    with eval_mode(policy):
+    with eval_mode(policy), policy.precision():
         embeds, mask = prefix_embeddings(policy, inputs)
         vocab = policy.backbone.get_output_embeddings().weight.shape[0]
         proc = GrammarLogitsProcessor(policy.grammar, vocab)

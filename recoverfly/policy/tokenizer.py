@@ -26,8 +26,9 @@ DIRECTION_PHRASES = (
 )
 
 
-def build_tokenizer(texts: Iterable[str], grammar: ActionGrammar, vocab_size: int) -> PreTrainedTokenizerFast:
-    """Train a word-level tokenizer (at most `vocab_size` text ids incl. specials) + action tokens."""
+def build_tokenizer(texts: Iterable[str], grammar: ActionGrammar | None, vocab_size: int) -> PreTrainedTokenizerFast:
+    """Train a word-level tokenizer (at most `vocab_size` text ids incl. specials) + action tokens
+    (none with `grammar=None`: `policy.action_tokens: reuse_tail` maps them onto the vocabulary)."""
     corpus = [t for t in texts if t] + [ACTION_SUFFIX]
     tok = Tokenizer(models.WordLevel(unk_token=UNK))
     tok.normalizer = normalizers.Sequence([normalizers.NFKC(), normalizers.Lowercase()])
@@ -37,7 +38,8 @@ def build_tokenizer(texts: Iterable[str], grammar: ActionGrammar, vocab_size: in
     fast = PreTrainedTokenizerFast(
         tokenizer_object=tok, pad_token=PAD, bos_token=BOS, eos_token=EOS, unk_token=UNK, padding_side="left",
     )
-    add_action_tokens(fast, grammar)
+    if grammar is not None:
+        add_action_tokens(fast, grammar)
     return fast
 
 
@@ -46,18 +48,40 @@ def add_action_tokens(tokenizer: PreTrainedTokenizerBase, grammar: ActionGrammar
     new = [t for t in grammar.new_token_strings() if t not in tokenizer.get_vocab()]
     if new:
         tokenizer.add_special_tokens({"additional_special_tokens": new}, replace_extra_special_tokens=False)
+    ensure_special_tokens(tokenizer)
+
+
+def ensure_special_tokens(tokenizer: PreTrainedTokenizerBase) -> None:
+    """PAD, BOS and EOS exist (added when a loaded tokenizer lacks one); padding on the left."""
     for name, value in (("pad_token", PAD), ("bos_token", BOS), ("eos_token", EOS)):
         if getattr(tokenizer, name) is None:
             tokenizer.add_special_tokens({name: value})
     tokenizer.padding_side = "left"
 
 
-def bind_grammar(grammar: ActionGrammar, tokenizer: PreTrainedTokenizerBase) -> ActionGrammar:
-    """The grammar speaking this tokenizer's ids (bins, LAND, then the tokenizer's EOS)."""
-    ids = tokenizer.convert_tokens_to_ids(grammar.new_token_strings())
-    unk = tokenizer.unk_token_id
-    if any(i is None or (unk is not None and i == unk) for i in ids):
-        raise CheckpointError("tokenizer lacks the action tokens; build it with build_tokenizer / add_action_tokens")
+def tail_token_ids(tokenizer: PreTrainedTokenizerBase, count: int) -> list[int]:
+    """`policy.action_tokens: reuse_tail`: the last `count` ordinary ids of the base vocabulary,
+    from the end down (OpenVLA's rarely used tokens; special and added tokens are skipped)."""
+    special = set(tokenizer.all_special_ids)
+    ids = [i for i in range(tokenizer.vocab_size - 1, -1, -1) if i not in special][:count]
+    if len(ids) < count:
+        raise CheckpointError(f"policy.action_tokens = reuse_tail needs {count} ordinary tokens, the tokenizer has "
+                              f"{len(ids)}; use policy.action_tokens=add")
+    return ids
+
+
+def bind_grammar(grammar: ActionGrammar, tokenizer: PreTrainedTokenizerBase, mode: str = "add") -> ActionGrammar:
+    """The grammar speaking this tokenizer's ids (bins, LAND, then the tokenizer's EOS).
+
+    `mode` is `policy.action_tokens`: `add` finds the grammar's own token strings, `reuse_tail`
+    takes the tail of the vocabulary (see `tail_token_ids`)."""
+    if mode == "reuse_tail":
+        ids = tail_token_ids(tokenizer, grammar.num_actions - 1)
+    else:
+        ids = tokenizer.convert_tokens_to_ids(grammar.new_token_strings())
+        unk = tokenizer.unk_token_id
+        if any(i is None or (unk is not None and i == unk) for i in ids):
+            raise CheckpointError("tokenizer lacks the action tokens; build it with build_tokenizer / add_action_tokens")
     return grammar.bind(list(ids) + [tokenizer.eos_token_id])
 
 
@@ -66,5 +90,5 @@ def load_tokenizer(directory: str | Path, grammar: ActionGrammar | None = None) 
     tok = AutoTokenizer.from_pretrained(str(directory), local_files_only=True)
     if grammar is not None:
         add_action_tokens(tok, grammar)
-    tok.padding_side = "left"
+    ensure_special_tokens(tok)
     return tok

@@ -45,7 +45,9 @@ def build_initial_policy(cfg: RecoverflyConfig, train_episodes):
     """A fresh policy (or one over `policy.backbone.path`, with that checkpoint's tokenizer)."""
     from recoverfly.policy.model import build_policy
 
-    return build_policy(cfg, tokenizer_corpus(cfg, train_episodes)).to(cfg.run.device)
+    from recoverfly.policy.device import check_device
+
+    return build_policy(cfg, tokenizer_corpus(cfg, train_episodes)).to(check_device(cfg.run.device))
 
 
 def _recovery_command(ep, k: int, pose, cfg: RecoverflyConfig) -> tuple[float, float, float]:
@@ -169,7 +171,7 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
     from recoverfly.data.prepare import load_dataset
     from recoverfly.policy.checkpoint import save_policy
     from recoverfly.policy.model import enable_lora, merge_lora
-    from recoverfly.rl.trainer import META_FILE, POLICY_DIR, is_complete
+    from recoverfly.rl.trainer import META_FILE, POLICY_DIR, is_complete, print_memory_report
 
     out = Path(out) if out else cfg.run_dir / "init"
     meta = {"stage": 0, "config": cfg.section_hash("run", "data", "sim", "events", "prompt", "policy", "bc")}
@@ -192,6 +194,7 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
     policy = build_initial_policy(cfg, dataset.split("train"))
     if cfg.bc.train == "lora":
         enable_lora(policy, cfg.policy.lora)
+    print_memory_report(policy, cfg.run.device)
     grammar, pad_id = policy.grammar, policy.tokenizer.pad_token_id
     out.mkdir(parents=True, exist_ok=True)
     cfg.save(out)

@@ -54,18 +54,15 @@ def init_distributed(device: str) -> DistContext:
 
     With `run.device=cuda` each rank takes the GPU of its LOCAL_RANK and nccl; on CPU, gloo.
     """
-    from recoverfly.errors import ConfigError
+    from recoverfly.policy.device import check_device, is_cuda, process_group_backend, rank_device
 
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"run.device = {device!r} is not allowed: no CUDA device is available here")
+    check_device(device)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return DistContext(device=device)
-    cuda = device.startswith("cuda")
-    if cuda:
-        local = int(os.environ.get("LOCAL_RANK", "0"))
-        torch.cuda.set_device(local)
-        device = f"cuda:{local}"
+    device = rank_device(device, int(os.environ.get("LOCAL_RANK", "0")))
+    if is_cuda(device):
+        torch.cuda.set_device(torch.device(device))
     if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if cuda else "gloo")
+        dist.init_process_group(backend=process_group_backend(device))
     return DistContext(rank=dist.get_rank(), world_size=dist.get_world_size(), device=device)

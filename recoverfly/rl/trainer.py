@@ -7,6 +7,8 @@ reference, carries the failure pool over and samples with the stage-2 sampler (q
 
 With LoRA (the paper's setting) a fresh zero-initialised adapter is trained over the frozen
 start policy, so the adapter-disabled model *is* the reference and the KL is 0 at the start.
+A start checkpoint that carries its own unmerged adapter has it continued (`ppo.adapter:
+continue`, the paper's App. A.2) with a frozen copy of it as the reference: KL 0 again.
 """
 
 from __future__ import annotations
@@ -158,6 +160,30 @@ def make_sampler_for(cfg: RecoverflyConfig, name: str, train_episodes):
     return make_sampler(name, by_scene, quota=cfg.curriculum.quota, rare_threshold=cfg.curriculum.rare_threshold)
 
 
+def prepare_finetune(policy, cfg: RecoverflyConfig) -> None:
+    """What RL trains: the start policy's own adapter (`ppo.adapter: continue`, when it has one),
+    a fresh zero-init adapter over the merged start policy, or every weight (`ppo.finetune: full`)."""
+    from recoverfly.policy.model import continue_adapter, enable_lora, merge_lora
+
+    if cfg.ppo.finetune == "lora":
+        if policy.has_adapter and cfg.ppo.adapter == "continue":
+            continue_adapter(policy)
+        else:
+            enable_lora(merge_lora(policy), cfg.policy.lora)
+    else:
+        merge_lora(policy)
+        policy.set_full_finetune()
+
+
+def print_memory_report(policy, device) -> None:
+    """Parameter count, trainable share and peak memory, on stderr at the start of a run."""
+    import sys
+
+    from recoverfly.policy.device import format_memory_report, memory_report
+
+    print(format_memory_report(memory_report(policy, device)), file=sys.stderr)
+
+
 def reference_fn(policy, cfg: RecoverflyConfig):
     """The frozen reference's log-distributions over the valid action tokens."""
     from recoverfly.policy.decode import evaluate_actions
@@ -179,7 +205,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     """Train one stage; returns the stage directory (holding `policy/`, log.jsonl, replay_pool.json)."""
     from recoverfly.data.prepare import load_dataset
     from recoverfly.policy.checkpoint import load_policy, save_policy
-    from recoverfly.policy.model import enable_lora, merge_lora
+    from recoverfly.policy.model import merge_lora
     from recoverfly.rl.optim import split_params
     from recoverfly.rl.ppo import ppo_update
     from recoverfly.rl.replay import FailurePool
@@ -209,11 +235,9 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     episodes = {ep.id: ep for ep in train_eps}
 
     policy = load_policy(start, cfg, device=dist.device)
-    if cfg.ppo.finetune == "lora":
-        enable_lora(policy, cfg.policy.lora)
-    else:
-        for p in policy.parameters():
-            p.requires_grad_(True)
+    prepare_finetune(policy, cfg)
+    if dist.is_main:
+        print_memory_report(policy, dist.device)
     seed = base_seed + dist.rank  # each rank collects its own rollouts
     reference = reference_fn(policy, cfg)
     loop = TrainLoop(policy, out, split_params(policy),
