@@ -156,18 +156,19 @@ class VlaPolicy(nn.Module):
         self._vlm_tokens: int | None = None
         self.reference_adapter: str | None = None  # a frozen copy of a continued adapter (`continue_adapter`)
         if cfg.gradient_checkpointing:
-            self.backbone.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+            self.backbone.activation_checkpointing_enable({"use_reentrant": False})
+            self.train()
 
     def train(self, mode: bool = True) -> "VlaPolicy":
-        """As nn.Module.train; with gradient checkpointing the LM's layers keep their `training`
-        flag on (transformers checkpoints only in training mode) while every other module,
-        dropout included, follows `mode`, so the forwards the decoder runs in eval mode still
-        recompute their activations in backward."""
-        super().train(mode)
-        if self.cfg.gradient_checkpointing:
-            for module in self.backbone.modules():
-                if getattr(module, "gradient_checkpointing", False) is True:
-                    module.training = True
+        """As nn.Module.train. With gradient checkpointing every module stays in eval mode (all
+        forwards run in eval mode anyway, see decode.py, and the backward's recompute must too)
+        except the LM's layers' own `training` flag, which transformers needs on to checkpoint."""
+        if not self.cfg.gradient_checkpointing:
+            return super().train(mode)
+        super().train(False)
+        for module in self.backbone.modules():
+            if getattr(module, "gradient_checkpointing", False) is True:
+                module.training = True
         return self
 
     # -- pieces the decoder uses ----------------------------------------------------------
