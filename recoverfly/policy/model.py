@@ -122,6 +122,15 @@ def resize_embeddings(model: PreTrainedModel, size: int) -> None:
             weight[old:] = weight[:old].mean(0, keepdim=True)
 
 
+def text_decoder(model: nn.Module) -> nn.Module:
+    """The base language model (hidden states out, no head): `get_decoder()` down to the model
+    that is its own decoder (OpenVLA's `language_model` is a whole causal LM, LLaVA's is not)."""
+    decoder = model.get_decoder()
+    while hasattr(decoder, "get_decoder") and decoder.get_decoder() is not decoder:
+        decoder = decoder.get_decoder()
+    return decoder
+
+
 class VlaPolicy(nn.Module):
     """Observation (2 views + prompt) -> grammar-constrained action tokens, and a value.
 
@@ -131,7 +140,7 @@ class VlaPolicy(nn.Module):
     def __init__(self, cfg: PolicyConfig, tokenizer: PreTrainedTokenizerBase, grammar: ActionGrammar,
                  backbone: PreTrainedModel | None = None, image_processor: Any | None = None,
                  dtype: str = "float32") -> None:
-        from recoverfly.policy.vlm import is_vlm_config, vision_tower
+        from recoverfly.policy.vlm import is_vlm_model, vision_tower
 
         super().__init__()
         self.cfg = cfg
@@ -139,7 +148,7 @@ class VlaPolicy(nn.Module):
         self.grammar = grammar  # bound to the tokenizer's ids
         self.dtype_name = dtype  # run.dtype: autocast on CUDA (see policy/device.py)
         self.backbone = backbone if backbone is not None else build_backbone(cfg, tokenizer, dtype)
-        self.is_vlm = is_vlm_config(self.backbone.config)
+        self.is_vlm = is_vlm_model(self.backbone)
         self.image_processor = image_processor  # a VLM's own (None: resize + normalise, see vlm.py)
         hidden = self.backbone.get_input_embeddings().weight.shape[1]
         if self.is_vlm:
@@ -215,7 +224,7 @@ class VlaPolicy(nn.Module):
         return not any(p.requires_grad for p in self.vision_parameters())
 
     def decoder(self) -> nn.Module:
-        return self.backbone.get_decoder()
+        return text_decoder(self.backbone)
 
     def embed_tokens(self, ids: torch.Tensor) -> torch.Tensor:
         return self.backbone.get_input_embeddings()(ids)

@@ -25,7 +25,8 @@ from torch import nn
 
 from recoverfly.errors import CheckpointError
 
-TOWER_NAMES = ("vision_tower", "vision_model", "visual", "vision_encoder")  # LLaVA/PaliGemma, Idefics3/SmolVLM, Qwen2-VL
+# LLaVA/PaliGemma, Idefics3/SmolVLM, Qwen2-VL, other, OpenVLA/Prismatic
+TOWER_NAMES = ("vision_tower", "vision_model", "visual", "vision_encoder", "vision_backbone")
 
 
 def is_vlm_config(config: Any) -> bool:
@@ -33,6 +34,15 @@ def is_vlm_config(config: Any) -> bool:
     from transformers.models.auto.modeling_auto import MODEL_FOR_IMAGE_TEXT_TO_TEXT_MAPPING_NAMES
 
     return getattr(config, "model_type", None) in MODEL_FOR_IMAGE_TEXT_TO_TEXT_MAPPING_NAMES
+
+
+def is_vlm_model(model: nn.Module) -> bool:
+    """Whether a loaded backbone carries its own vision tower."""
+    try:
+        vision_tower(model)
+    except CheckpointError:
+        return False
+    return True
 
 
 def backbone_kind(path: str | None, kind: str) -> str:
@@ -98,7 +108,9 @@ def vision_tower(model: nn.Module) -> nn.Module:
 
 def language_model_prefix(model: nn.Module) -> str:
     """Dotted name of the language model inside the VLM (where LoRA goes)."""
-    decoder = model.get_decoder()
+    from recoverfly.policy.model import text_decoder
+
+    decoder = text_decoder(model)
     for name, module in model.named_modules():
         if module is decoder:
             return name
