@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from recoverfly.config.base import Section
 
@@ -22,12 +22,6 @@ class BackboneConfig(Section):
     intermediate_size: int = Field(256, ge=8)
     max_position_embeddings: int = Field(256, ge=16)
     vocab_size: int = Field(512, ge=64, description="text vocabulary of the local tokenizer")
-
-    @model_validator(mode="after")
-    def _vlm_needs_a_path(self) -> "BackboneConfig":
-        if self.kind == "vlm" and not self.path:
-            raise ValueError("policy.backbone.kind = vlm needs policy.backbone.path (a local vision-language model directory)")
-        return self
 
 
 class VisionConfig(Section):

@@ -396,13 +396,14 @@ def build_policy(cfg: Any, texts: Iterable[str], seed: int | None = None) -> Vla
     grammar = ActionGrammar(cfg.sim.actions)
     mode = cfg.policy.action_tokens
     path = cfg.policy.backbone.path
+    kind = backbone_kind(path, cfg.policy.backbone.kind)
     adding = grammar if mode == "add" else None
     if path and any((Path(path) / f).is_file() for f in ("tokenizer.json", "tokenizer_config.json")):
         tokenizer = load_tokenizer(path, adding)
     else:
         tokenizer = build_tokenizer(texts, adding, cfg.policy.backbone.vocab_size)
     bound = bind_grammar(grammar, tokenizer, mode)
-    processor = load_image_processor(path) if path and backbone_kind(path, cfg.policy.backbone.kind) == "vlm" else None
+    processor = load_image_processor(path) if kind == "vlm" else None
     dtype = getattr(getattr(cfg, "run", None), "dtype", "float32")
     with torch.random.fork_rng(devices=[]):
         if seed is not None:

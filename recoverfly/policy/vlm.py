@@ -47,6 +47,10 @@ def is_vlm_model(model: nn.Module) -> bool:
 
 def backbone_kind(path: str | None, kind: str) -> str:
     """`causal_lm` or `vlm`: the configured kind, or (`auto`) what the config saved at `path` is."""
+    if kind == "vlm" and not path:
+        from recoverfly.errors import ConfigError
+
+        raise ConfigError("policy.backbone.kind = vlm needs policy.backbone.path (a local vision-language model directory)")
     if kind != "auto":
         return kind
     if not path:

@@ -19,6 +19,7 @@ bc:
   epochs: 8
   augment: true        # corrective states (the TravelUAV-DA analogue): +14 pp seen SR in our runs
 ppo:
+  adapter: fresh       # the published runs: a fresh adapter over the merged start policy
   # The paper's budget: fresh tasks capped at 25% of the training set over both stages (~30%
   # with replays); it ends each stage after about 7 epochs, before rollout_epochs.
   fresh_fraction: 0.25

@@ -135,3 +135,18 @@ def test_gpt2_default_lora_targets_come_from_peft_and_bad_names_fail_in_one_line
     enable_lora(policy, cfg.policy.lora.model_copy(update={"target_modules": "all-linear"}))
     lora = {n.split(".lora_")[0].rsplit(".", 1)[-1] for n, _ in policy.backbone.named_parameters() if "lora_A" in n}
     assert lora == {"c_attn", "c_fc", "c_proj"}
+
+
+def test_the_aerialvla_preset_needs_a_path_and_then_runs_a_vlm(tiny_vlms):
+    with pytest.raises(ConfigError, match="policy.backbone.kind = vlm needs policy.backbone.path"):
+        build_policy(load_config("aerialvla"), TEXTS)
+    cfg = load_config("aerialvla", {"policy.backbone.path": str(tiny_vlms["llava"]), "run.dtype": "float32"})
+    policy = build_policy(cfg, TEXTS, seed=0)
+    assert policy.is_vlm and len(policy.grammar.token_ids) == 3 * 99 + 2
+    lm = language_model_prefix(policy.backbone)
+    linear = {n for n, m in policy.backbone.named_modules() if isinstance(m, torch.nn.Linear) and n.startswith(lm + ".")}
+    enable_lora(policy, cfg.policy.lora)  # all-linear: every linear layer of the language model
+    adapted = {n.split(".lora_A")[0] for n, _ in policy.backbone.named_parameters() if "lora_A" in n}
+    assert linear and adapted == linear
+    out = act(policy, build_inputs(policy, make_obs(2)), greedy=True)
+    assert all(a["invalid"] == 0 for a in out.actions)
