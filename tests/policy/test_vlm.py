@@ -123,10 +123,12 @@ def test_gpt2_default_lora_targets_come_from_peft_and_bad_names_fail_in_one_line
     from vlm_fixtures import make_tiny_gpt2
 
     cfg = load_config("default", {**TINY, "policy.backbone.path": str(make_tiny_gpt2(tmp_path))})
-    policy = build_policy(cfg, TEXTS, seed=0)
+    policy = spread_init(build_policy(cfg, TEXTS, seed=0))
     enable_lora(policy, cfg.policy.lora)
     lora = {n.split(".lora_")[0].rsplit(".", 1)[-1] for n, _ in policy.backbone.named_parameters() if "lora_A" in n}
     assert lora == {"c_attn"}  # peft's default for gpt2
+    inputs = build_inputs(policy, make_obs(4))
+    assert torch.equal(act(policy, inputs, greedy=True).tokens, generate_tokens(policy, inputs))  # and it runs
     policy = build_policy(cfg, TEXTS, seed=0)
     bad = cfg.policy.lora.model_copy(update={"target_modules": ("q_proj", "nonsense")})
     with pytest.raises(ConfigError, match=r"match no linear layer of the gpt2 language model; its linear layers: c_attn"):
