@@ -217,7 +217,9 @@ def test_nan_loss_keeps_the_last_checkpoint_and_the_cli_says_so_in_one_line(tiny
 
     res = runner.invoke(app, ["train", "--stage", "1", "-c", "tiny", *sets(overrides), "--out", str(out), "--resume"])
     assert res.exit_code == 2
-    assert res.stderr.strip().splitlines() == ["error: loss became nan; stopped before the update, last checkpoint kept"]
+    errors = [line for line in res.stderr.strip().splitlines() if line.startswith("error")]  # besides the run's size
+    assert errors == ["error: loss became nan; stopped before the update, last checkpoint kept"]
+    assert "Traceback" not in res.stderr
     assert "Traceback" not in res.output
     assert (out / "train_state.pt").read_bytes() == state
 

@@ -66,6 +66,9 @@ def test_lora_adapts_the_language_model_only(vlm):
     assert lora and all(n.startswith(lm + ".") for n in lora)
     trainable = [n for n, p in policy.named_parameters() if p.requires_grad]
     assert all("lora_" in n or n.startswith("value_head.") for n in trainable)
+    assert policy.vision_frozen  # tower and projector fixed: act's visual tokens are reused in the update
+    policy.set_full_finetune()  # full fine-tuning: the projector trains, the tower stays frozen
+    assert not policy.vision_frozen and not any(p.requires_grad for p in vision_tower(policy.backbone).parameters())
 
 
 def test_checkpoint_round_trip(vlm, tmp_path):
