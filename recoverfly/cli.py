@@ -80,16 +80,27 @@ def _load(config: Optional[str], overrides: Optional[list[str]], extra: dict | N
     return cfg
 
 
-def _seeds(text: Optional[str]) -> Optional[list[int]]:
+def _seeds(text: Optional[str], option: str = "--seeds", example: str = "1,42,12345") -> Optional[list[int]]:
     if text is None:
         return None
     try:
         seeds = [int(s) for s in text.split(",") if s.strip()]
     except ValueError:
-        raise UserError(f"--seeds {text!r}: expected comma-separated integers, e.g. 1,42,12345") from None
+        raise UserError(f"{option} {text!r}: expected comma-separated integers, e.g. {example}") from None
     if not seeds:
-        raise UserError("--seeds: give at least one seed")
+        raise UserError(f"{option}: give at least one seed")
+    if len(set(seeds)) != len(seeds):
+        raise UserError(f"{option} {text!r}: a seed is repeated")
     return seeds
+
+
+TrainSeedsOpt = typer.Option(None, "--train-seeds", help="RL training seeds, e.g. 0,1,2: every RL variant trained "
+                             "once per seed from the same initial policy (= --set run.train_seeds=[...]; "
+                             "default: the preset's, else run.seed)")
+
+
+def _train_seeds(text: Optional[str]) -> Optional[list[int]]:
+    return _seeds(text, "--train-seeds", "0,1,2")
 
 
 # -- config ----------------------------------------------------------------------------
@@ -223,11 +234,14 @@ def pipeline_cmd(
     set_: Optional[list[str]] = SetOpt,
     out: Optional[Path] = typer.Option(None, "--out", help="run directory (default runs/<preset>)"),
     seeds: Optional[str] = typer.Option(None, "--seeds", help="evaluation seeds, e.g. 1,42,12345"),
+    train_seeds: Optional[str] = TrainSeedsOpt,
 ) -> None:
-    """prepare-data -> pretrain -> train stage 1 -> stage 2 -> evaluate -> report, resumable."""
+    """prepare-data -> pretrain -> (train stage 1 -> stage 2 -> evaluate) per training seed ->
+    evaluate the baselines and the initial policy -> report, resumable."""
     from recoverfly.pipeline import run_pipeline
 
-    cfg = _load(config, set_, {"run.dir": str(out) if out else None, "eval.seeds": _seeds(seeds)})
+    cfg = _load(config, set_, {"run.dir": str(out) if out else None, "eval.seeds": _seeds(seeds),
+                               "run.train_seeds": _train_seeds(train_seeds)})
     report = run_pipeline(cfg)
     typer.echo(f"report: {report}")
 
@@ -239,11 +253,12 @@ def study_cmd(
     config: Optional[str] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
     seeds: Optional[str] = typer.Option(None, "--seeds", help="evaluation seeds"),
+    train_seeds: Optional[str] = TrainSeedsOpt,
 ) -> None:
-    """Run every variant of a study from one shared dataset and initial policy."""
+    """Run every variant of a study (once per training seed) from one shared dataset and initial policy."""
     from recoverfly.pipeline import run_study
 
-    cfg = _load(config, set_, {"eval.seeds": _seeds(seeds)})
+    cfg = _load(config, set_, {"eval.seeds": _seeds(seeds), "run.train_seeds": _train_seeds(train_seeds)})
     path = run_study(cfg, study)
     typer.echo(f"study written: {path}")
 

@@ -7,6 +7,7 @@ on it.
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import yaml
 from recoverfly.config import PRESETS_DIR, RecoverflyConfig
 from recoverfly.errors import ConfigError, MissingPrerequisite, UserError
 from recoverfly.io import write_json
+from recoverfly.report.runs import TRAIN_SEEDS_FILE
 
 STUDIES_DIR = PRESETS_DIR / "studies"
 BASELINES = ("expert", "random", "fixed")
@@ -43,8 +45,31 @@ def train_stages(cfg: RecoverflyConfig, run_dir: Path, init: Path) -> Path:
     return final
 
 
+def seed_dir(cfg: RecoverflyConfig, run_dir: Path, seed: int) -> Path:
+    """Where training seed `seed` of a run lives: the run's own directory for `run.seed` (so
+    single-seed runs keep their paths and stay valid), `RUN/seed<S>/` for any other."""
+    return Path(run_dir) if seed == cfg.run.seed else Path(run_dir) / f"seed{seed}"
+
+
+def train_and_evaluate(cfg: RecoverflyConfig, run_dir: Path, init: Path) -> None:
+    """Every training seed of one RL variant from the same initial policy, each trained and
+    evaluated into its own directory (skipped when up to date, resumed when interrupted);
+    `train_seeds.json` lists them for the report."""
+    seeds = cfg.run.training_seeds
+    for seed in seeds:
+        scfg = cfg if seed == cfg.run.seed else cfg.with_overrides({"run.seed": seed})
+        sdir = seed_dir(cfg, run_dir, seed)
+        final = train_stages(scfg, sdir, init)
+        evaluate_fresh(scfg, str(final), sdir / "eval" / "final")
+    listing = {"seeds": {str(s): seed_dir(cfg, run_dir, s).relative_to(run_dir).as_posix() for s in seeds}}
+    path = Path(run_dir) / TRAIN_SEEDS_FILE
+    if not path.is_file() or json.loads(path.read_text()) != listing:  # an up-to-date run stays untouched
+        write_json(path, listing)
+
+
 def run_pipeline(cfg: RecoverflyConfig) -> Path:
-    """prepare-data -> pretrain -> train 1 -> train 2 -> evaluate (5 policies) -> report."""
+    """prepare-data -> pretrain -> (train 1 -> train 2 -> evaluate) per training seed ->
+    evaluate the baselines and the initial policy -> report."""
     from recoverfly.data.prepare import prepare_data
     from recoverfly.rl.bc import pretrain
 
@@ -52,11 +77,10 @@ def run_pipeline(cfg: RecoverflyConfig) -> Path:
     cfg.save(run_dir)
     prepare_data(cfg)
     init = pretrain(cfg, resume=True, restart_stale=True)
-    final = train_stages(cfg, run_dir, init)
+    train_and_evaluate(cfg, run_dir, init)
     for name in BASELINES:
         evaluate_fresh(cfg, name, run_dir / "eval" / name)
     evaluate_fresh(cfg, str(init), run_dir / "eval" / "init")
-    evaluate_fresh(cfg, str(final), run_dir / "eval" / "final")
     build_report(cfg, "all", [run_dir], run_dir / "report")
     return run_dir / "report" / "report.md"
 
@@ -83,13 +107,12 @@ def run_study(cfg: RecoverflyConfig, study: str) -> Path:
     for variant in spec["variants"]:
         vdir = study_dir / variant["name"]
         vcfg = cfg.with_overrides({**variant["set"], "run.dir": str(vdir), "data.dir": str(cfg.data_dir)})
-        final = train_stages(vcfg, vdir, init)
-        evaluate_fresh(vcfg, str(final), vdir / "eval" / "final")
+        train_and_evaluate(vcfg, vdir, init)
     # Last, so that a pipeline running alongside has usually evaluated the same policy by then.
     init_eval = study_dir / "init" / "eval" / "init"
     _start_from(cfg.run_dir / "eval" / "init", init_eval)
     evaluate_fresh(cfg, str(init), init_eval)
-    write_json(study_dir / "study.json", {"study": study, "variants": [
+    write_json(study_dir / "study.json", {"study": study, "train_seeds": cfg.run.training_seeds, "variants": [
         {k: v[k] for k in ("name", "label", "components")} for v in spec["variants"]]})
     build_report(cfg, study, [study_dir], study_dir / "report")
     return study_dir

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from recoverfly.config.base import Section
 from recoverfly.config.data import DataConfig, EvalConfig
@@ -32,6 +32,10 @@ class RunConfig(Section):
 
     dir: str | None = Field(None, description="run directory; default runs/<preset>")
     seed: int = 0
+    train_seeds: list[int] | None = Field(
+        None, description="training seeds of every RL variant in `pipeline` and `study` (one run each, from the "
+                          "same dataset and initial policy); None = [run.seed]. The run.seed one keeps the "
+                          "run's own paths, another S goes to RUN/seedS/")
     device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1, ... (under torchrun: each rank's LOCAL_RANK GPU)")
     dtype: Literal["float32", "bfloat16"] = Field(
         "float32", description="bfloat16: a loaded backbone stored in bf16 and forwards autocast on CUDA; "
@@ -39,6 +43,19 @@ class RunConfig(Section):
     threads: int | None = Field(None, ge=1, description="torch CPU threads; None keeps torch's choice")
     num_workers: int = Field(0, ge=0, description="env worker processes for evaluation and rollouts; 0 = in-process")
     tensorboard: bool = Field(False, description="also write training scalars for TensorBoard (needs `tensorboard`)")
+
+
+    @field_validator("train_seeds")
+    @classmethod
+    def _distinct_train_seeds(cls, seeds: list[int] | None) -> list[int] | None:
+        if seeds is not None and (not seeds or len(set(seeds)) != len(seeds)):
+            raise ValueError("give distinct seeds, at least one")
+        return seeds
+
+    @property
+    def training_seeds(self) -> list[int]:
+        """The RL training seeds: `train_seeds`, else the one `seed`."""
+        return list(self.train_seeds) if self.train_seeds is not None else [self.seed]
 
 
 class RecoverflyConfig(Section):

@@ -15,6 +15,8 @@ Conventions (see BENCHMARK.md "Metrics"):
   std 0. A seed with no episodes in a subset is left out of that subset's mean.
 - Per-seed keys in metrics.json are strings (JSON object keys); `n` of an aggregated subset
   is the total number of episode results over all seeds.
+- `{metric}_ci` of an aggregated subset: the 95% bootstrap CI [low, high] of its mean over
+  the tasks (a task's seeds kept together; eval/stats.py), None with fewer than 2 tasks.
 """
 
 from __future__ import annotations
@@ -131,6 +133,7 @@ def aggregate(
             for seed in seed_list
         }
         entry: dict[str, Any] = over_seeds(per_seed)
+        _add_intervals(entry, rows, split, success_radius)
         entry["per_seed"] = per_seed
         terminations: dict[str, int] = {}
         for r in rows:
@@ -138,6 +141,17 @@ def aggregate(
         entry["terminations"] = dict(sorted(terminations.items()))
         out[split] = entry
     return out
+
+
+def _add_intervals(entry: dict[str, Any], rows: Sequence[Mapping[str, Any]], split: str,
+                   success_radius: float) -> None:
+    """`{metric}_ci` per subset: the bootstrap interval over the split's tasks."""
+    from recoverfly.eval.stats import estimate
+
+    for subset in SUBSETS:
+        for key in METRIC_KEYS:
+            est = estimate({"": rows}, split, subset, key, success_radius) if entry[subset]["n"] else None
+            entry[subset][f"{key}_ci"] = list(est.ci) if est is not None and est.ci is not None else None
 
 
 def check_results(results: Sequence[Mapping[str, Any]]) -> None:

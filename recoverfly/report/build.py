@@ -8,6 +8,9 @@ Layouts read (see docs/ARCHITECTURE.md):
   `<variant>/eval/final/...`, `<variant>/stage*/...`, `init/eval/init/metrics.json`.
 - replay report: a study dir, or any two of: an evaluation dir (`RUN/eval/<policy>/`, holding
   episodes.jsonl) or a run/variant dir (its eval/final, else its eval/init).
+- training seeds: a run or variant dir with `train_seeds.json` holds one run per training seed
+  (see report/runs.py); a policy's row pools their evaluations, its intervals come from their
+  episodes.jsonl (eval/stats.py).
 Anything missing is named in the table notes (or raises MissingPrerequisite when nothing at all
 is there), never skipped silently.
 """
@@ -24,10 +27,12 @@ from rich.text import Text
 from recoverfly.errors import DataError, MissingPrerequisite, UserError
 from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, TEST_SPLIT_NAMES, read_episode_results, read_jsonl, read_metrics
 from recoverfly.eval.transitions import transitions_by_split
-from recoverfly.report import figures
+from recoverfly.report import claims, figures
 from recoverfly.report.render import FORMATS, atomic_write_text, to_markdown, to_rich, write_table
+from recoverfly.report.runs import ROOT_SEED, load_evaluations, seed_runs
 from recoverfly.report.tables import (
-    Entry, Table, ablation_table, main_table, ppo_table, replay_table, sampling_table,
+    SPLIT_LABELS, Comparison, Entry, Table, ablation_table, comparison_table, main_table, ppo_table, replay_table,
+    sampling_table,
 )
 
 REPORT_KINDS = ("main", "ablations", "sampling", "replay", "ppo", "all")
@@ -52,14 +57,22 @@ class Section:
     tables: list[Table] = field(default_factory=list)
     figures: list[Path] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    evidence: dict[str, Any] = field(default_factory=dict)  # what the claims table reads (report/claims.py)
 
 
 # -- loading ------------------------------------------------------------------------------
-def load_entry(metrics_path: Path, label: str, **kwargs: Any) -> Entry:
-    """An Entry whose metrics are None when the file is missing (a corrupt file raises)."""
-    metrics_path = Path(metrics_path)
-    metrics = read_metrics(metrics_path) if metrics_path.is_file() else None
-    return Entry(label, metrics, str(metrics_path), **kwargs)
+def load_policy(eval_dirs: dict[str, Path], label: str, name: str = "", **kwargs: Any) -> Entry:
+    """An Entry pooling one policy's evaluations under each training seed (seed -> eval dir):
+    metrics None when none exists; episode results (for the intervals) when all have them."""
+    metrics, episodes, notes = load_evaluations(eval_dirs)
+    first = Path(next(iter(eval_dirs.values()))) / "metrics.json"
+    source = str(first) if metrics is None or len(eval_dirs) == 1 else f"{first} (+{len(eval_dirs) - 1} seeds)"
+    return Entry(label, metrics, source, episodes=episodes, name=name, load_note="; ".join(notes) or None, **kwargs)
+
+
+def seed_evals(run_dir: Path, policy: str = "final") -> dict[str, Path]:
+    """Training seed -> `eval/<policy>` of each of a run's training seeds."""
+    return {seed: d / "eval" / policy for seed, d in seed_runs(run_dir).items()}
 
 
 def load_study(study_dir: Path) -> dict[str, Any]:
@@ -94,14 +107,46 @@ def study_kind(study: dict[str, Any], study_dir: Path) -> str:
 
 def variant_entries(study_dir: Path, study: dict[str, Any]) -> list[Entry]:
     study_dir = Path(study_dir)
-    return [load_entry(study_dir / v["name"] / "eval" / "final" / "metrics.json", v.get("label", v["name"]),
-                       components=v.get("components", {}))
+    return [load_policy(seed_evals(study_dir / v["name"]), v.get("label", v["name"]), v["name"],
+                        components=v.get("components", {}))
             for v in study["variants"]]
 
 
 def init_entry(study_dir: Path, study: dict[str, Any]) -> Entry:
-    path = Path(study_dir) / "init" / "eval" / "init" / "metrics.json"
-    return load_entry(path, study.get("init_label", POLICY_LABELS["init"]))
+    return load_policy({ROOT_SEED: Path(study_dir) / "init" / "eval" / "init"},
+                       study.get("init_label", POLICY_LABELS["init"]), "init")
+
+
+def study_comparisons(kind: str, init: Entry, variants: Sequence[Entry]) -> list[Comparison]:
+    """The differences the paper reads in each study: the ablation's steps (each ID minus the
+    one before, ID 1 minus the initial policy) and the full method minus the initial policy;
+    every sampling strategy minus the initial policy and the last (the curriculum) minus each
+    other; every PPO level minus the first (token minus sequence)."""
+    def diff(new: Entry, base: Entry) -> Comparison:
+        return Comparison(f"{new.label} − {base.label}", new, base)
+
+    if kind == "ablations":
+        steps = [diff(v, prev) for prev, v in zip([init, *variants[:-1]], variants)]
+        return steps + ([diff(variants[-1], init)] if len(variants) > 1 else [])
+    if kind == "sampling":
+        last = variants[-1:]
+        return [diff(v, init) for v in variants] + [diff(last[0], v) for v in variants[:-1]] if last else []
+    return [diff(v, variants[0]) for v in variants[1:]]
+
+
+def differences(section: Section, name: str, title: str, comparisons: Sequence[Comparison],
+                fig_dir: Path | None, metrics: Sequence[str] = ("SR",), seeds: Seeds = None) -> Table:
+    """The comparison table of a section (+ its forest plot under `fig_dir`), its estimates
+    kept as claims evidence."""
+    table = comparison_table(name, title, comparisons, metrics, seeds)
+    section.tables.append(table)
+    section.evidence[table.name] = table.estimates
+    items = [(f"{r.label} · {c.label}", cell.value, *cell.ci) for r in table.rows
+             for cell, c in zip(r.cells[1:], table.columns[1:]) if cell.value is not None and cell.ci]
+    if fig_dir is not None and items:
+        section.figures.append(figures.forest_figure(items, Path(fig_dir) / f"{table.name}_forest.png",
+                                                     f"{title}: paired differences, 95% CI"))
+    return table
 
 
 def stage_logs(run_dir: Path) -> tuple[list[list[dict]], list[Path]]:
@@ -120,15 +165,18 @@ def stage_logs(run_dir: Path) -> tuple[list[list[dict]], list[Path]]:
 
 
 # -- builders -----------------------------------------------------------------------------
-def main_section(run_dir: Path, prefix: str = "", seeds: Seeds = None) -> Section:
-    """Tables 1-3 for one run dir: one table per evaluation split present."""
+def main_section(run_dir: Path, prefix: str = "", seeds: Seeds = None, fig_dir: Path | None = None) -> Section:
+    """Tables 1-3 for one run dir (one table per evaluation split present; the final policy
+    pooled over the run's training seeds), RecoverFly minus the initial policy with paired CIs,
+    and with `fig_dir` the per-split SR chart and the forest plot."""
     run_dir = Path(run_dir)
     eval_dir = run_dir / "eval"
     extra = sorted(p.name for p in eval_dir.iterdir() if p.is_dir() and p.name not in POLICY_ORDER) \
         if eval_dir.is_dir() else []
     entries = [
-        load_entry(eval_dir / name / "metrics.json", POLICY_LABELS.get(name, name),
-                   reference=name == "expert", rule_before=name in ("random", "final"))
+        load_policy(seed_evals(run_dir) if name == "final" else {ROOT_SEED: eval_dir / name},
+                    POLICY_LABELS.get(name, name), name, reference=name == "expert",
+                    rule_before=name in ("random", "final"))
         for name in (*POLICY_ORDER, *extra)
     ]
     present = [e for e in entries if e.metrics is not None]
@@ -143,38 +191,71 @@ def main_section(run_dir: Path, prefix: str = "", seeds: Seeds = None) -> Sectio
             section.tables.append(table)
         elif split in TEST_SPLIT_NAMES:  # val only where it was evaluated
             section.notes.append(f"no {split} results in {eval_dir}")
+    by_name = {e.name: e for e in entries}
+    section.evidence["init_episodes"] = by_name["init"].episodes
+    name = f"{prefix}_differences" if prefix else "main_differences"
+    if by_name["init"].metrics is not None and by_name["final"].metrics is not None:
+        differences(section, name, f"RecoverFly − initial policy{f' ({prefix})' if prefix else ''}",
+                    [Comparison("RecoverFly − BC init", by_name["final"], by_name["init"])], fig_dir,
+                    metrics=("SR", "OSR", "SPL", "NE"), seeds=seeds)
+    if fig_dir is not None:
+        bars = {e.label: {split: (est["mean"], est["low"], est["high"]) for t in section.tables
+                          for key, est in t.estimates.items()
+                          for split in [key.split("/")[1]] if key == f"{e.name}/{split}/full/SR"}
+                for e in entries if not e.reference and e.name in ("init", "final")}
+        bars = {k: v for k, v in bars.items() if v}
+        if bars:
+            section.figures.append(figures.split_sr_figure(bars, Path(fig_dir) / "split_sr.png", SPLIT_LABELS))
     return section
 
 
-def ablations_section(study_dir: Path, seeds: Seeds = None) -> Section:
+def _study_differences(section: Section, study: dict[str, Any], kind: str, init: Entry | None,
+                       variants: list[Entry], fig_dir: Path | None, seeds: Seeds) -> None:
+    comparisons = study_comparisons(kind, init, variants) if variants else []
+    if comparisons:
+        differences(section, _named(Table("differences", "", []), study).name,
+                    f"{str(study['study']).capitalize()}: paired differences", comparisons, fig_dir, seeds=seeds)
+
+
+def ablations_section(study_dir: Path, seeds: Seeds = None, fig_dir: Path | None = None) -> Section:
     study = load_study(study_dir)
     variants = variant_entries(study_dir, study)
     components: list[str] = []
     for v in variants:
         components += [k for k in v.components if k not in components]
-    table = ablation_table(init_entry(study_dir, study), variants, components, seeds)
-    return Section(f"Ablations ({study_dir})", [_named(table, study)])
+    init = init_entry(study_dir, study)
+    table = ablation_table(init, variants, components, seeds)
+    section = Section(f"Ablations ({study_dir})", [_named(table, study)])
+    _study_differences(section, study, "ablations", init, variants, fig_dir, seeds)
+    return section
 
 
-def sampling_section(study_dir: Path, seeds: Seeds = None) -> Section:
+def sampling_section(study_dir: Path, seeds: Seeds = None, fig_dir: Path | None = None) -> Section:
     study = load_study(study_dir)
-    table = sampling_table(variant_entries(study_dir, study), seeds, init=init_entry(study_dir, study))
-    return Section(f"Scene sampling ({study_dir})", [_named(table, study)])
+    init, variants = init_entry(study_dir, study), variant_entries(study_dir, study)
+    table = sampling_table(variants, seeds, init=init)
+    section = Section(f"Scene sampling ({study_dir})", [_named(table, study)])
+    _study_differences(section, study, "sampling", init, variants, fig_dir, seeds)
+    return section
 
 
 def ppo_section(study_dir: Path, fig_dir: Path | None = None, seeds: Seeds = None) -> Section:
-    """Table 7 and, with `fig_dir`, Figure 8 (average return per step of each variant)."""
+    """Table 7, token minus sequence with its CI and, with `fig_dir`, Figure 8 (average return
+    per step of each variant, each training seed)."""
     study = load_study(study_dir)
-    section = Section(f"Token- vs sequence-level PPO ({study_dir})",
-                      [_named(ppo_table(variant_entries(study_dir, study), seeds), study)])
+    variants = variant_entries(study_dir, study)
+    section = Section(f"Token- vs sequence-level PPO ({study_dir})", [_named(ppo_table(variants, seeds), study)])
+    _study_differences(section, study, "ppo", None, variants, fig_dir, seeds)
     if fig_dir is not None:
         series = {}
         for v in study["variants"]:
-            logs, missing = stage_logs(Path(study_dir) / v["name"])
-            if not logs:
-                section.notes += [f"{v.get('label', v['name'])} — missing: {p}" for p in missing]
-            else:
-                series[v.get("label", v["name"])] = figures.return_series(logs)
+            for seed, sdir in seed_runs(Path(study_dir) / v["name"]).items():
+                logs, missing = stage_logs(sdir)
+                label = v.get("label", v["name"]) + ("" if seed == ROOT_SEED else f" (seed {seed})")
+                if not logs:
+                    section.notes += [f"{label} — missing: {p}" for p in missing]
+                else:
+                    series[label] = figures.return_series(logs)
         if series:
             section.figures.append(figures.returns_figure(series, Path(fig_dir) / "ppo_returns.png"))
     return section
@@ -284,12 +365,83 @@ def _replay_figures(run_dir: Path, fig_dir: Path, section: Section) -> None:
         section.notes.append(f"missing: {run_dir}/stage*/replay_pool.json")
 
 
+def learning_curves(run_dir: Path, fig_dir: Path, section: Section) -> None:
+    """Learning curves of every training seed of a run, from their stage logs."""
+    runs = {}
+    for seed, sdir in seed_runs(run_dir).items():
+        logs, missing = stage_logs(sdir)
+        if logs:
+            runs["" if seed == ROOT_SEED else seed] = logs
+        else:
+            section.notes += [f"learning curves: missing {p}" for p in missing]
+    if runs:
+        section.figures.append(figures.learning_curves_figure(runs, fig_dir / "learning_curves.png"))
+        section.evidence["stage_logs"] = runs
+
+
+def _targets(run_dir: Path) -> dict[str, tuple[float, float]]:
+    """Episode id -> target (x, y) from the run's test split files, where present."""
+    from recoverfly.data.episodes import EVAL_SPLITS, read_episodes
+
+    out = {}
+    for split_file in EVAL_SPLITS.values():
+        path = Path(run_dir) / "data" / f"{split_file}.jsonl"
+        if path.is_file():
+            out.update({e.id: (e.target.position[0], e.target.position[1]) for e in read_episodes(path)})
+    return out
+
+
+def trajectory_cases(base: Sequence[dict], new: Sequence[dict], targets: dict[str, tuple[float, float]],
+                     count: int = 4) -> list[dict]:
+    """Up to `count` tasks both policies played with recorded trajectories (the same
+    evaluation seed), one per split in turn, preferring those the new policy solved and the
+    baseline did not (as the paper's figure shows), then any other."""
+    index = {(str(r["episode_id"]), int(r["seed"])): r for r in base if r.get("trajectory")}
+    pairs = [(index[k], r) for r in new if r.get("trajectory")
+             for k in [(str(r["episode_id"]), int(r["seed"]))] if k in index]
+    pairs.sort(key=lambda p: (not (p[1]["success"] and not p[0]["success"]), p[0]["split"], str(p[0]["episode_id"])))
+    chosen, splits_used = [], []
+    for b, n in pairs:  # one task per split first, then the rest in order
+        if b["split"] not in splits_used:
+            chosen.append((b, n))
+            splits_used.append(b["split"])
+    chosen += [p for p in pairs if p not in chosen]
+    outcome = {True: "success"}
+    return [{"title": f"{b['split']} {b['episode_id']} (seed {b['seed']})", "paths": (b["trajectory"], n["trajectory"]),
+             "target": targets.get(str(b["episode_id"])),
+             "outcomes": (outcome.get(bool(b["success"]), b["termination"]), outcome.get(bool(n["success"]), n["termination"]))}
+            for b, n in chosen[:count]]
+
+
+def trajectory_figure(run_dir: Path, fig_dir: Path, section: Section) -> None:
+    """The paper's qualitative trajectories: the initial and the final policy (its first
+    training seed) on the same tasks, from the `trajectory` field of their episodes.jsonl."""
+    base_path = Path(run_dir) / "eval" / "init" / "episodes.jsonl"
+    new_path = next(iter(seed_evals(run_dir).values())) / "episodes.jsonl"
+    if not base_path.is_file() or not new_path.is_file():
+        section.notes.append(f"no trajectory figure: needs {base_path} and {new_path}")
+        return
+    cases = trajectory_cases(read_jsonl(base_path), read_jsonl(new_path), _targets(run_dir))
+    if not cases:
+        section.notes.append("no trajectory figure: the episodes hold no `trajectory` field "
+                             "(evaluate with --set eval.save_trajectories=true)")
+        return
+    section.figures.append(figures.trajectories_figure(cases, fig_dir / "trajectories.png",
+                                                       (POLICY_LABELS["init"], POLICY_LABELS["final"])))
+
+
 def training_figures(run_dir: Path, fig_dir: Path, rare_threshold: int | None = None) -> Section:
-    """Figures 6, 7 and 9 from a run dir's stage logs, replay pool and dataset manifest; the
+    """Learning curves, Figures 6, 7 and 9 from a run dir's stage logs (Figures 6 and 7 of its
+    first training seed), replay pool and dataset manifest, and the trajectory figure; the
     curriculum's `rare_threshold` marks Figure 9's rare scenes (a note says when it is not given)."""
     run_dir, fig_dir = Path(run_dir), Path(fig_dir)
     section = Section(f"Training ({run_dir})")
-    _replay_figures(run_dir, fig_dir, section)
+    learning_curves(run_dir, fig_dir, section)
+    first_seed, first_dir = next(iter(seed_runs(run_dir).items()))
+    if first_seed != ROOT_SEED and len(seed_runs(run_dir)) > 1:
+        section.notes.append(f"failure events and replay pool: training seed {first_seed}")
+    _replay_figures(first_dir, fig_dir, section)
+    trajectory_figure(run_dir, fig_dir, section)
     manifest = run_dir / "data" / "manifest.json"
     if manifest.is_file():
         try:
@@ -314,9 +466,9 @@ def _read_json(path: Path) -> Any:
 def study_sections(study_dir: Path, fig_dir: Path, seeds: Seeds = None) -> list[Section]:
     kind = study_kind(load_study(study_dir), study_dir)
     if kind == "ablations":
-        return [ablations_section(study_dir, seeds), replay_section([study_dir], fig_dir / "replay")]
+        return [ablations_section(study_dir, seeds, fig_dir), replay_section([study_dir], fig_dir / "replay")]
     if kind == "sampling":
-        return [sampling_section(study_dir, seeds)]
+        return [sampling_section(study_dir, seeds, fig_dir)]
     return [ppo_section(study_dir, fig_dir, seeds)]
 
 
@@ -329,13 +481,25 @@ def all_sections(run_dirs: Sequence[Path], fig_dir: Path, seeds: Seeds = None,
         if (d / "study.json").is_file():
             sections += study_sections(d, fig_dir / d.name, seeds)
             continue
-        sections.append(main_section(d, d.name if prefix_runs else "", seeds))
-        sections.append(training_figures(d, fig_dir / d.name if prefix_runs else fig_dir, rare_threshold))
+        run_figs = fig_dir / d.name if prefix_runs else fig_dir
+        sections.append(main_section(d, d.name if prefix_runs else "", seeds, run_figs))
+        sections.append(training_figures(d, run_figs, rare_threshold))
         studies = d / "studies"
         for sd in sorted(studies.iterdir()) if studies.is_dir() else []:
             if (sd / "study.json").is_file():
                 sections += study_sections(sd, fig_dir / sd.name, seeds)
+    sections.append(claims_section(sections))
     return sections
+
+
+def claims_section(sections: Sequence[Section]) -> Section:
+    """The claims table from every section's evidence (the first run's where several are
+    reported: the first section to offer a piece of evidence wins)."""
+    evidence: dict[str, Any] = {}
+    for s in sections:
+        for k, v in s.evidence.items():
+            evidence.setdefault(k, v)
+    return Section("Claims", [claims.claims_table(evidence)])
 
 
 # -- entry point --------------------------------------------------------------------------
@@ -367,11 +531,11 @@ def build_sections(kind: str, run_dirs: Sequence[Path], out_dir: Path, seeds: Se
             raise MissingPrerequisite(f"{d}: directory not found")
     fig_dir = Path(out_dir) / "figures"
     if kind == "main":
-        return [main_section(d, d.name if len(run_dirs) > 1 else "", seeds) for d in run_dirs]
+        return [main_section(d, d.name if len(run_dirs) > 1 else "", seeds, fig_dir) for d in run_dirs]
     if kind == "ablations":
-        return [ablations_section(d, seeds) for d in run_dirs]
+        return [ablations_section(d, seeds, fig_dir) for d in run_dirs]
     if kind == "sampling":
-        return [sampling_section(d, seeds) for d in run_dirs]
+        return [sampling_section(d, seeds, fig_dir) for d in run_dirs]
     if kind == "ppo":
         return [ppo_section(d, fig_dir, seeds) for d in run_dirs]
     if kind == "replay":
@@ -403,6 +567,23 @@ def report(kind: str, run_dirs: Sequence[Path], out_dir: Path, formats: Sequence
         if console is not None:
             for n in s.notes:
                 console.print(Text(f"note: {n}", style="yellow"))
+    estimates = {t.name: t.estimates for s in sections for t in s.tables if t.estimates}
+    if estimates:
+        written.append(write_estimates(out_dir / "metrics.json", estimates))
     if kind == "all":
         written.append(atomic_write_text(out_dir / "report.md", report_markdown(sections, out_dir)))
     return written
+
+
+def write_estimates(path: Path, estimates: dict[str, dict]) -> Path:
+    """The report's metrics.json: per table, every estimate behind its cells (mean, 95% CI
+    bounds `low`/`high`, tasks, per-training-seed means, and `p_value` for differences),
+    merged into what earlier report kinds wrote there."""
+    old: dict[str, Any] = {}
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            old = {}
+    merged = {**(old if isinstance(old, dict) else {}), **estimates}
+    return atomic_write_text(path, json.dumps(merged, indent=2, sort_keys=True) + "\n")

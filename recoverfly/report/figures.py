@@ -16,6 +16,8 @@ from typing import Any, Iterable, Mapping, Sequence
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from recoverfly.report.log_fields import CURVES, log_value
+
 FAILURE_EVENTS = ("collision", "away", "timeout", "early_stop", "stuck")
 NOT_FAILURES = ("success", "invalid")  # invalid is a per-step flag, not a navigation event
 POOL_STATES = ("active", "solved", "dropped")
@@ -129,9 +131,17 @@ def replay_states_figure(pool: Mapping[str, Any], path: Path) -> Path:
 
 def return_series(stage_logs: Sequence[Sequence[Mapping[str, Any]]]) -> list[float]:
     """`mean_return` per update, stage 1 then stage 2 concatenated (each in update order)."""
+    return curve_series(stage_logs, "mean_return")
+
+
+def curve_series(stage_logs: Sequence[Sequence[Mapping[str, Any]]], field: str) -> list[float]:
+    """One log field per update, stage 1 then stage 2 concatenated (each in update order);
+    NaN where a record lacks it, so the updates keep their places."""
     out: list[float] = []
     for records in stage_logs:
-        out += [float(r["mean_return"]) for r in sorted(records, key=lambda r: r.get("update", 0))]
+        for r in sorted(records, key=lambda r: log_value(r, "update") or 0):
+            v = log_value(r, field)
+            out.append(float("nan") if v is None else v)
     return out
 
 
@@ -181,4 +191,100 @@ def scene_distribution_figure(manifest: Mapping[str, Any], path: Path, rare_thre
         fig.axes[0].legend(handles=[Patch(color=_COLOURS[0], label=f"common (≥ {rare_threshold})"),
                                     Patch(color=_COLOURS[3], label=f"rare (< {rare_threshold})")],
                            fontsize=8, frameon=False)
+    return _save(fig, path)
+
+
+def learning_curves_figure(runs: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], path: Path) -> Path:
+    """Learning curves per PPO update (success rate, return, KL to the reference, entropy, clip
+    fraction), one line per training seed, the stages concatenated with a dotted line where
+    stage 2 begins. `runs`: training seed -> its stage logs (stage 1 first)."""
+    fig = Figure(figsize=(11.0, 2.6), layout="constrained")
+    axes = fig.subplots(1, len(CURVES))
+    for i, (seed, logs) in enumerate(runs.items()):
+        boundary = len(logs[0]) if len(logs) > 1 else None
+        for ax, (field, label) in zip(axes, CURVES.items()):
+            values = curve_series(logs, field)
+            ax.plot(range(1, len(values) + 1), values, color=_COLOURS[i % len(_COLOURS)], marker="o",
+                    markersize=2.5, label=f"seed {seed}" if len(runs) > 1 else None)
+            if boundary is not None and i == 0:
+                ax.axvline(boundary + 0.5, color="0.6", linestyle=":", linewidth=1)
+            ax.set_title(label, fontsize=9)
+            ax.set_xlabel("PPO update", fontsize=8)
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3)
+    if len(runs) > 1:
+        axes[0].legend(fontsize=7, frameon=False)
+    fig.suptitle("Learning curves (dotted: stage 2 starts)", fontsize=10)
+    return _save(fig, path)
+
+
+Interval = tuple[float, float | None, float | None]  # mean, low, high
+
+
+def split_sr_figure(rows: Mapping[str, Mapping[str, Interval]], path: Path, split_labels: Mapping[str, str]) -> Path:
+    """Full-split SR per split, one bar per policy, with its 95% CI as error bars (none drawn
+    where a policy has no interval). `rows`: policy label -> split -> (mean, low, high)."""
+    splits = [s for s in split_labels if any(s in v for v in rows.values())]
+    fig = Figure(figsize=(max(5.0, 1.6 * len(splits) + 2.0), 3.4), layout="constrained")
+    ax = fig.add_subplot()
+    width = 0.8 / max(1, len(rows))
+    for i, (label, by_split) in enumerate(rows.items()):
+        xs = [j + (i - (len(rows) - 1) / 2) * width for j, s in enumerate(splits) if s in by_split]
+        vals = [by_split[s] for s in splits if s in by_split]
+        means = [m for m, _, _ in vals]
+        err = [[m - lo if lo is not None else 0 for m, lo, _ in vals],
+               [hi - m if hi is not None else 0 for m, _, hi in vals]]
+        ax.bar(xs, means, width, yerr=err, capsize=3, label=label, color=_COLOURS[i % len(_COLOURS)])
+    ax.set_xticks(range(len(splits)), [split_labels[s] for s in splits], fontsize=8)
+    ax.set_ylabel("SR (%)")
+    ax.set_title("Full-split success rate with 95% CIs", fontsize=10)
+    ax.legend(fontsize=7, frameon=False)
+    ax.spines[["top", "right"]].set_visible(False)
+    return _save(fig, path)
+
+
+def forest_figure(items: Sequence[tuple[str, float, float | None, float | None]], path: Path, title: str,
+                  xlabel: str = "difference (percentage points)") -> Path:
+    """A forest plot: one row per (label, difference, CI low, CI high), a line at 0; a row
+    whose interval excludes 0 is drawn solid, one that covers 0 hollow."""
+    fig = Figure(figsize=(6.4, 0.32 * len(items) + 1.2), layout="constrained")
+    ax = fig.add_subplot()
+    ys = list(range(len(items)))[::-1]
+    for y, (label, mean, low, high) in zip(ys, items):
+        decided = low is not None and (low > 0 or high < 0)
+        if low is not None:
+            ax.hlines(y, low, high, color=_COLOURS[0], linewidth=1.5)
+        ax.plot([mean], [y], "o", color=_COLOURS[0], markerfacecolor=_COLOURS[0] if decided else "white")
+    ax.axvline(0, color="0.4", linewidth=0.8)
+    ax.set_yticks(ys, [label for label, *_ in items], fontsize=7)
+    ax.set_xlabel(xlabel, fontsize=8)
+    ax.set_title(title, fontsize=9)
+    ax.grid(axis="x", alpha=0.3)
+    return _save(fig, path)
+
+
+def trajectories_figure(cases: Sequence[Mapping[str, Any]], path: Path, labels: tuple[str, str]) -> Path:
+    """The paper's qualitative trajectories: per task, the top-down paths of two policies from
+    the same start. Each case: {"title", "paths": (xyz list, xyz list), "target": (x, y) | None,
+    "radius": metres, "outcomes": (str, str)}."""
+    fig = Figure(figsize=(3.2 * len(cases), 3.4), layout="constrained")
+    axes = fig.subplots(1, len(cases), squeeze=False)[0]
+    for ax, case in zip(axes, cases):
+        for k, (points, colour) in enumerate(zip(case["paths"], (_COLOURS[3], _COLOURS[2]))):
+            xs, ys = [p[0] for p in points], [p[1] for p in points]
+            ax.plot(xs, ys, color=colour, linewidth=1.4, label=f"{labels[k]}: {case['outcomes'][k]}")
+            ax.plot(xs[-1:], ys[-1:], "x", color=colour)
+        start = case["paths"][0][0]
+        ax.plot([start[0]], [start[1]], "o", color="black", markersize=4, label="start")
+        if case.get("target") is not None:
+            from matplotlib.patches import Circle
+
+            tx, ty = case["target"]
+            ax.add_patch(Circle((tx, ty), case.get("radius", 20.0), fill=False, linestyle="--", color="0.3"))
+            ax.plot([tx], [ty], "*", color="black", markersize=8, label="target")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(case["title"], fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.legend(fontsize=6, frameon=False, loc="best")
+    fig.suptitle("Trajectories on the same tasks (top view, metres)", fontsize=10)
     return _save(fig, path)

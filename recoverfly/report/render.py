@@ -1,8 +1,9 @@
 """Render a `Table` as a rich Table (terminal), Markdown, LaTeX booktabs or CSV.
 
 Styling applies to the value only: Markdown **x** / <u>x</u>, LaTeX \\textbf / \\underline,
-rich bold / underline. A std is shown as "x ± s", a change as "x (+0.21 ↑)". Missing values
-are "–" ("--" in LaTeX, empty in CSV). CSV holds plain numbers, with the std and the change
+rich bold / underline. A std is shown as "x ± s", a 95% interval as "x [lo, hi]", a change as
+"x (+0.21 ↑)", a paired test as "p 0.012". Missing values are "–" ("--" in LaTeX, empty in
+CSV). CSV holds plain numbers, with the std, the interval bounds, the change and the p-value
 in their own columns.
 """
 
@@ -57,9 +58,22 @@ def delta_text(delta: float, decimals: int = 2) -> str:
 
 
 def _extras(cell: Cell, col: Column) -> tuple[str | None, str | None]:
-    std = format_number(cell.std, col.decimals) if cell.std is not None and cell.value is not None else None
+    """The text after the value: '± std' or '[lo, hi]' (and ' p 0.012'), and the change."""
+    spread = None
+    if cell.value is not None and cell.ci is not None:
+        lo, hi = (format_number(v, col.decimals, col.signed) for v in cell.ci)
+        spread = f"[{lo}, {hi}]"
+    elif cell.std is not None and cell.value is not None:
+        spread = f"± {format_number(cell.std, col.decimals)}"
+    if cell.value is not None and cell.p is not None:
+        spread = f"{spread} " if spread else ""
+        spread += f"p {p_text(cell.p)}"
     delta = delta_text(cell.delta, col.decimals) if cell.delta is not None else None
-    return std, delta
+    return spread, delta
+
+
+def p_text(p: float) -> str:
+    return "< 0.001" if p < 0.001 else f"{p:.3f}"
 
 
 def header_text(col: Column, sep: str = " ") -> str:
@@ -77,9 +91,9 @@ def _md_cell(cell: Cell, col: Column) -> str:
         text = f"**{text}**"
     if cell.value is not None and cell.underline:
         text = f"<u>{text}</u>"
-    std, delta = _extras(cell, col)
-    if std:
-        text += f" ± {std}"
+    spread, delta = _extras(cell, col)
+    if spread:
+        text += f" {_md_escape(spread)}"
     if delta:
         text += f" {delta}"
     return text
@@ -119,9 +133,9 @@ def _tex_cell(cell: Cell, col: Column) -> str:
         text = rf"\textbf{{{text}}}"
     if cell.value is not None and cell.underline:
         text = rf"\underline{{{text}}}"
-    std, delta = _extras(cell, col)
-    if std:
-        text += rf" $\pm$ {std}"
+    spread, delta = _extras(cell, col)
+    if spread:
+        text += " " + latex_escape(spread)
     if delta is not None:
         d = format_number(cell.delta, col.decimals, signed=True)
         arrow = {1: r"\,\uparrow", -1: r"\,\downarrow", 0: ""}[delta_sign(cell.delta, col.decimals)]
@@ -176,15 +190,21 @@ def to_csv(table: Table) -> str:
 
     cols = list(enumerate(table.columns))
     with_std = {j for j, _ in cols if any(r.cells[j].std is not None for r in table.rows)}
+    with_ci = {j for j, _ in cols if any(r.cells[j].ci is not None for r in table.rows)}
     with_delta = {j for j, _ in cols if any(r.cells[j].delta is not None for r in table.rows)}
+    with_p = {j for j, _ in cols if any(r.cells[j].p is not None for r in table.rows)}
     header: list[str] = []
     for j, c in cols:
         name = clean(header_text(c))
         header.append(name)
         if j in with_std:
             header.append(f"{name} std")
+        if j in with_ci:
+            header += [f"{name} ci_low", f"{name} ci_high"]
         if j in with_delta:
             header.append(f"{name} change")
+        if j in with_p:
+            header.append(f"{name} p")
     has_notes = any(r.note for r in table.rows)
     if has_notes:
         header.append("note")
@@ -198,8 +218,12 @@ def to_csv(table: Table) -> str:
             line.append(_plain(cell.value))
             if j in with_std:
                 line.append(_plain(cell.std))
+            if j in with_ci:
+                line += [_plain(cell.ci[0]), _plain(cell.ci[1])] if cell.ci else ["", ""]
             if j in with_delta:
                 line.append(_plain(cell.delta))
+            if j in with_p:
+                line.append(_plain(cell.p))
         if has_notes:
             line.append(row.note or "")
         writer.writerow(line)
@@ -323,7 +347,7 @@ def _rich_part(table: Table, body: list[list[Text]], widths: list[int], cols: li
     """One rich table of the columns `cols` (see `_heads` for `groups`); the notes go in the
     caption of the last part."""
     notes = table.all_notes() if caption else []
-    rt = RichTable(title=title, caption="\n".join(notes) or None, caption_justify="left")
+    rt = RichTable(title=title, caption=Text("\n".join(notes)) if notes else None, caption_justify="left")
     heads = _heads(table, cols, groups)
     for j in cols:
         rt.add_column(heads[j], justify=table.columns[j].align, width=label_width if j == 0 else widths[j],
@@ -340,9 +364,9 @@ def _rich_row(row: Row, columns: list[Column]) -> list[Text]:
     for cell, c in zip(row.cells, columns):
         style = " ".join(s for s, on in (("bold", cell.bold), ("underline", cell.underline)) if on)
         text = Text(value_text(cell, c), style=style if cell.value is not None else "")
-        std, delta = _extras(cell, c)
-        if std:
-            text.append(f"\n± {std}")
+        spread, delta = _extras(cell, c)
+        if spread:
+            text.append(f"\n{spread}")
         if delta:
             text.append(f"\n{delta}")
         texts.append(text)

@@ -1,7 +1,7 @@
 """Table models and the builders of the paper's tables from loaded metrics.
 
 A `Table` is plain data (columns with optional grouped headers, rows of `Cell`s carrying a
-value, std, change and bold/underline flags); `report/render.py` turns it into rich, Markdown,
+value, std or 95% CI, change, p-value and bold/underline flags); `report/render.py` turns it into rich, Markdown,
 LaTeX or CSV. Builders never drop a missing or incomplete input: the row stays, its cells show
 "–" and the row's note names what is missing, so nothing is silently averaged.
 """
@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, Literal, Mapping, Sequence
 
+from recoverfly.eval import stats
 from recoverfly.eval.metrics import TEST_SPLIT_NAMES, over_seeds
 
 Better = Literal["higher", "lower"]
@@ -37,6 +38,8 @@ class Cell:
     value: float | int | str | bool | None = None
     std: float | None = None
     delta: float | None = None
+    ci: tuple[float, float] | None = None  # 95% interval; shown instead of the std
+    p: float | None = None  # paired test of a difference
     bold: bool = False
     underline: bool = False
 
@@ -60,6 +63,7 @@ class Table:
     columns: list[Column]
     rows: list[Row] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    estimates: dict[str, dict[str, Any]] = field(default_factory=dict)  # key -> Estimate.to_json(), for metrics.json
 
     def groups(self) -> list[tuple[str, int, int]]:
         """Runs of equal consecutive group labels as (label, first column index, span)."""
@@ -87,6 +91,9 @@ class Entry:
     components: Mapping[str, Any] = field(default_factory=dict)
     reference: bool = False
     rule_before: bool = False
+    episodes: Mapping[str, Sequence[Mapping[str, Any]]] | None = None  # training seed -> episode results
+    name: str = ""  # the variant's or policy's directory name (comparison keys)
+    load_note: str | None = None  # what loading its training seeds left out
 
 
 def _is_number(value: Any) -> bool:
@@ -188,13 +195,57 @@ def _reaveraged(block: Mapping[str, Any], drop: Sequence[str]) -> dict[str, Any]
 def _split_state(entry: Entry, split: str, ref: SplitRef) -> tuple[Mapping | None, str | None]:
     """The split's block (incomplete seeds left out) and a note if the entry is missing, lacks
     the split, or some seeds are missing or incomplete."""
+    block, note, _ = _split_used(entry, split, ref)
+    return block, note
+
+
+def _split_used(entry: Entry, split: str, ref: SplitRef) -> tuple[Mapping | None, str | None, list[str]]:
+    """`_split_state` and the evaluation seeds left out (also left out of the intervals)."""
     if entry.metrics is None:
-        return None, f"missing: {entry.source}"
+        return None, "; ".join(filter(None, [entry.load_note, f"missing: {entry.source}"])), []
     if split not in entry.metrics:
-        return None, f"no {split} results in {entry.source}"
+        return None, f"no {split} results in {entry.source}", []
     block = entry.metrics[split]
     partial, note = _coverage(block, ref)
-    return (_reaveraged(block, partial) if partial else block), note
+    note = "; ".join(filter(None, [entry.load_note, note])) or None
+    return (_reaveraged(block, partial) if partial else block), note, partial
+
+
+def _runs(entry: Entry, drop: Sequence[str] = ()) -> stats.Runs | None:
+    """The entry's episode results per training seed, without the evaluation seeds `drop`."""
+    if not entry.episodes:
+        return None
+    return {t: [r for r in rs if str(r["seed"]) not in drop] for t, rs in entry.episodes.items()}
+
+
+def estimate_of(entry: Entry, splits: Sequence[str], subset: str, metric: str,
+                refs: Mapping[str, SplitRef]) -> stats.Estimate | None:
+    """The bootstrap estimate of one cell (None without episode results), the incomplete
+    evaluation seeds of any split left out as the table's means leave them out."""
+    drop = sorted({d for s in splits for d in _split_used(entry, s, refs[s])[2]})
+    runs = _runs(entry, drop)
+    return stats.estimate(runs, list(splits), subset, metric) if runs else None
+
+
+def _ci_cell(value: Any, std: float | None, est: stats.Estimate | None) -> Cell:
+    return Cell(value, None if est is not None and est.ci is not None else std, ci=est.ci if est else None)
+
+
+def _train_seeds_text(entries: Sequence[Entry]) -> str:
+    """Which training seeds stand behind the rows, e.g. 'training seeds 0, 1, 2 (RecoverFly)'."""
+    multi = [(e.label, list(e.episodes)) for e in entries if e.episodes and len(e.episodes) > 1]
+    if not multi:
+        return "one training seed per row"
+    parts = {", ".join(seeds): [] for _, seeds in multi}
+    for label, seeds in multi:
+        parts[", ".join(seeds)].append(label)
+    return "; ".join(f"training seeds {k} ({', '.join(v)})" for k, v in parts.items()) + "; one for the others"
+
+
+def ci_note(entries: Sequence[Entry]) -> str:
+    """What the intervals resampled, for every table that shows them."""
+    return (f"[low, high]: 95% CI of the mean; {stats.RESAMPLED}; {_train_seeds_text(entries)}. "
+            "Training seeds are not resampled: the intervals are conditional on the seeds trained.")
 
 
 def _seed_count(block: Mapping[str, Any] | None) -> int:
@@ -214,6 +265,7 @@ def main_table(split: str, entries: Sequence[Entry], seeds: Sequence[str] | None
         for metric, better in METRIC_BETTER.items():
             columns.append(Column(f"{subset}.{metric}", f"{metric}{ARROWS[better]}", sub_label, better))
     ref = split_ref(entries, split, seeds)
+    refs = {split: ref}
     where = "the Validation set" if split == "val" else f"the Test {SPLIT_LABELS[split]} set"
     table = Table(f"main_{split}", f"Comparison on {where}", columns)
     for e in entries:
@@ -223,13 +275,18 @@ def main_table(split: str, entries: Sequence[Entry], seeds: Sequence[str] | None
         for subset in SUBSET_LABELS:
             for metric in METRIC_BETTER:
                 sub = block.get(subset, {}) if block else {}
-                cells.append(Cell(sub.get(metric), sub.get(f"{metric}_std") if multi else None))
+                est = estimate_of(e, [split], subset, metric, refs) if block else None
+                if est is not None:
+                    table.estimates[f"{e.name or e.label}/{split}/{subset}/{metric}"] = est.to_json()
+                cells.append(_ci_cell(sub.get(metric), sub.get(f"{metric}_std") if multi else None, est))
         table.rows.append(Row(cells, e.rule_before, ranked=not e.reference, note=note))
     table.notes.append(
-        "NE in metres, other metrics in %; mean ± population std over evaluation seeds "
-        f"({_seeds_text([ref])}; {ref.episodes} episodes each). Bold/underline: best/second-best, "
-        "reference rows excluded."
+        "NE in metres, other metrics in %; mean over evaluation seeds "
+        f"({_seeds_text([ref])}; {ref.episodes} episodes each), ± population std over them where no "
+        "interval could be computed. Bold/underline: best/second-best, reference rows excluded."
     )
+    if any(e.episodes for e in entries):
+        table.notes.append(ci_note(entries))
     return rank_columns(table)
 
 
@@ -248,20 +305,25 @@ def _sr_columns(splits: Sequence[str], group: str = "") -> list[Column]:
         Column(s, SPLIT_LABELS[s], group, "higher") for s in splits if s not in TEST_SPLIT_NAMES]
 
 
-def _sr_row(entry: Entry, refs: Mapping[str, SplitRef], base: list[float | None] | None):
-    """SR cells (mean ± std) per test split + unweighted Avg. over them (None unless every test
-    split is there; no std), then val if `refs` has it, and notes (the order of `_sr_columns`)."""
-    values, stds, notes = [], [], []
+def _sr_row(entry: Entry, refs: Mapping[str, SplitRef], base: list[float | None] | None,
+            estimates: dict[str, dict] | None = None):
+    """SR cells (mean with its CI, or ± std without episode results) per test split +
+    unweighted Avg. over them (None unless every test split is there; its CI resamples each
+    split's tasks), then val if `refs` has it, and notes (the order of `_sr_columns`)."""
+    values, stds, ests, notes = [], [], [], []
     splits = [*TEST_SPLIT_NAMES, "avg", *(s for s in refs if s not in TEST_SPLIT_NAMES)]
     for split in splits:
         if split == "avg":
             tests = values[:len(TEST_SPLIT_NAMES)]
-            values.append(sum(tests) / len(tests) if all(v is not None for v in tests) else None)
+            complete = all(v is not None for v in tests)
+            values.append(sum(tests) / len(tests) if complete else None)
             stds.append(None)
+            ests.append(estimate_of(entry, TEST_SPLIT_NAMES, "full", "SR", refs) if complete else None)
             continue
         value, std, note = full_sr(entry, split, refs[split])
         values.append(value)
         stds.append(std)
+        ests.append(estimate_of(entry, [split], "full", "SR", refs) if value is not None else None)
         if note and note not in notes:
             notes.append(note)
     cells = []
@@ -269,7 +331,11 @@ def _sr_row(entry: Entry, refs: Mapping[str, SplitRef], base: list[float | None]
         delta = None
         if base is not None and v is not None and base[i] is not None:
             delta = round(v, 2) - round(base[i], 2)
-        cells.append(Cell(v, stds[i] if v is not None else None, delta=delta))
+        cell = _ci_cell(v, stds[i] if v is not None else None, ests[i])
+        cell.delta = delta
+        cells.append(cell)
+        if estimates is not None and ests[i] is not None:
+            estimates[f"{entry.name or entry.label}/{splits[i]}/full/SR"] = ests[i].to_json()
     return values, cells, ("; ".join(notes) or None)
 
 
@@ -288,8 +354,9 @@ def _sr_seeds_note(refs: Mapping[str, SplitRef]) -> str:
     """The seeds behind every ± and the episodes each seed covers, so a shortfall shared by
     every row (which `expected_episodes` cannot see) is visible too."""
     counts = ", ".join(f"{SPLIT_LABELS[s]} {r.episodes}" for s, r in refs.items())
-    return (f"Full-split SR in %: mean ± population std over evaluation seeds {_seeds_text(list(refs.values()))} "
-            f"(episodes per seed: {counts}); no ± for a single seed.")
+    return (f"Full-split SR in %: mean over evaluation seeds {_seeds_text(list(refs.values()))} "
+            f"(episodes per seed: {counts}); ± population std over them only where no interval could be "
+            "computed, none for a single seed.")
 
 
 def _sr_rows(table: Table, init: Entry | None, entries: Sequence[Entry], refs: dict[str, SplitRef],
@@ -298,16 +365,19 @@ def _sr_rows(table: Table, init: Entry | None, entries: Sequence[Entry], refs: d
     its change against it; `leading(entry)` gives the cells between label and SR (None: init)."""
     base = None
     if init is not None:
-        base, cells, note = _sr_row(init, refs, None)
+        base, cells, note = _sr_row(init, refs, None, table.estimates)
         table.rows.append(Row([Cell(init.label)] + leading(None) + cells, ranked=False, note=note))
     for i, e in enumerate(entries):
-        _, cells, note = _sr_row(e, refs, base)
+        _, cells, note = _sr_row(e, refs, base, table.estimates)
         table.rows.append(Row([Cell(e.label)] + leading(e) + cells, rule_before=init is not None and i == 0,
                               note=note))
     table.notes.append(_sr_seeds_note(refs))
     if init is not None:
         table.notes.append(f"Parenthesised values: change vs {init.label}; Avg. is the unweighted mean of the "
                            "splits' means.")
+    everyone = [e for e in (init, *entries) if e is not None]
+    if any(e.episodes for e in everyone):
+        table.notes.append(ci_note(everyone))
 
 
 # The component keys of recoverfly/presets/studies/ablations.yaml (and older spellings) -> Table 4 headers.
@@ -370,7 +440,10 @@ def ppo_table(entries: Sequence[Entry], seeds: Sequence[str] | None = None) -> T
         cells = [Cell(SPLIT_LABELS[split])]
         for e in entries:
             value, std, note = full_sr(e, split, refs[split])
-            cells.append(Cell(value, std))
+            est = estimate_of(e, [split], "full", "SR", refs) if value is not None else None
+            if est is not None:
+                table.estimates[f"{e.name or e.label}/{split}/full/SR"] = est.to_json()
+            cells.append(_ci_cell(value, std, est))
             if note and f"{e.label} — {note}" not in table.notes:
                 table.notes.append(f"{e.label} — {note}")
         numbers = [round(float(c.value), 2) for c in cells[1:] if _is_number(c.value)]
@@ -378,6 +451,8 @@ def ppo_table(entries: Sequence[Entry], seeds: Sequence[str] | None = None) -> T
             c.bold = _is_number(c.value) and round(float(c.value), 2) == max(numbers)
         table.rows.append(Row(cells))
     table.notes.append(_sr_seeds_note(refs))
+    if any(e.episodes for e in entries):
+        table.notes.append(ci_note(entries))
     return table
 
 
@@ -406,3 +481,68 @@ def replay_table(by_split: Mapping[str, Mapping[str, Any] | None], title: str, n
                     "episode results had no counterpart and were left out")
         table.rows.append(Row(cells, rule_before=split == "all", note=note))
     return table
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """A difference the paper reads: `new` minus `base` on the same tasks."""
+
+    label: str
+    new: Entry
+    base: Entry
+
+    @property
+    def key(self) -> str:
+        return f"{self.new.name or self.new.label}-{self.base.name or self.base.label}"
+
+
+def comparison_table(name: str, title: str, comparisons: Sequence[Comparison], metrics: Sequence[str] = ("SR",),
+                     seeds: Sequence[str] | None = None, with_avg: bool = True) -> Table:
+    """Paired differences with 95% CIs and paired permutation-test p-values: one row per
+    comparison and metric, one column per split (+ Avg. of the splits' differences). Needs the
+    episode results of both sides; a cell without them shows "–" and the row says why."""
+    entries = [e for c in comparisons for e in (c.new, c.base)]
+    refs = _refs_by_split(entries, seeds)
+    splits = list(TEST_SPLIT_NAMES)
+    columns = [Column("comparison", "Comparison", align="left")]
+    columns += [Column(s, SPLIT_LABELS[s], signed=True) for s in splits]
+    if with_avg:
+        columns.append(Column("avg", "Avg.", signed=True))
+    table = Table(name, title, columns)
+    for c in comparisons:
+        for metric in metrics:
+            label = c.label if len(metrics) == 1 else f"{c.label}: {metric}"
+            cells, notes = [Cell(label)], []
+            for key in splits + (["avg"] if with_avg else []):
+                group = splits if key == "avg" else [key]
+                d, note = _difference(c, group, metric, refs)
+                if note and note not in notes:
+                    notes.append(note)
+                if d is None:
+                    cells.append(Cell(None))
+                    continue
+                table.estimates[f"{c.key}/{key}/full/{metric}"] = {**d.to_json(), "label": label}
+                cells.append(Cell(d.mean, ci=d.ci, p=d.p_value))
+            table.rows.append(Row(cells, ranked=False, note="; ".join(notes) or None))
+    table.notes.append(
+        f"Paired difference (new − baseline) of full-split means, on the tasks both played; [low, high]: "
+        f"95% CI, {stats.RESAMPLED}; p: two-sided paired permutation test over tasks (scipy.stats."
+        f"permutation_test, permutation_type='samples': the two policies swapped within a task, "
+        f"{stats.RESAMPLES} resamples). {_train_seeds_text(entries)}; training seeds are not resampled. "
+        "95% per comparison, not corrected for multiple comparisons. NE in metres (lower is better), "
+        "other metrics in percentage points.")
+    return table
+
+
+def _difference(c: Comparison, splits: Sequence[str], metric: str, refs: Mapping[str, SplitRef]):
+    """The paired difference of one comparison over `splits`, or None and why."""
+    if not c.new.episodes or not c.base.episodes:
+        missing = [e.label for e in (c.new, c.base) if not e.episodes]
+        return None, f"no episode results for {', '.join(missing)}"
+    drops = []
+    for e in (c.new, c.base):
+        drops.append(sorted({d for s in splits for d in _split_used(e, s, refs[s])[2]}))
+        if any(_split_used(e, s, refs[s])[0] is None for s in splits):
+            return None, f"{e.label}: no results on {', '.join(splits)}"
+    d = stats.difference(_runs(c.new, drops[0]), _runs(c.base, drops[1]), list(splits), "full", metric)
+    return d, (None if d is not None else f"no common tasks on {', '.join(splits)}")

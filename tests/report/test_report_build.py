@@ -1,6 +1,7 @@
 """End-to-end report building over fixture run and study directories."""
 
 import json
+import re
 
 import pytest
 from rich.console import Console
@@ -30,17 +31,25 @@ def test_main_report_numbers_and_missing_policy_named(run_dir, tmp_path):
     out = tmp_path / "out"
     paths = report("main", [run_dir], out, console=Console(record=True, width=300))
     names = sorted(p.name for p in paths)
-    assert names == sorted(f"main_{s}.{f}" for s in ("seen", "unseen-map", "unseen-object")
-                           for f in ("md", "tex", "csv"))
+    assert names == sorted([f"main_{s}.{f}" for s in ("seen", "unseen-map", "unseen-object", "differences")
+                            for f in ("md", "tex", "csv")] + ["main_differences_forest.png", "split_sr.png",
+                                                              "metrics.json"])
     md = (out / "main_seen.md").read_text()
-    # final: SR per seed 50, 75, 50 -> mean 58.33, population std 11.79; init 25 +- 0
+    # final: SR per seed 50, 75, 50 -> mean 58.33 (per task 100, 100, 33.3, 0); init 25 on every seed
     final = next(l for l in md.splitlines() if l.startswith("| RecoverFly |")).split(" | ")
-    assert final[2] == "**58.33** ± 11.79"
+    low, high = map(float, re.fullmatch(r"\*\*58\.33\*\* \[(\S+), (\S+)\]", final[2]).groups())
+    assert low < 58.33 < high and high <= 100.0
+    saved = json.loads((out / "metrics.json").read_text())["main_seen"]["final/seen/full/SR"]
+    assert (round(saved["low"], 2), round(saved["high"], 2)) == (low, high) and saved["n_tasks"] == 4
     init = next(l for l in md.splitlines() if l.startswith("| BC init (AerialVLA analogue) |")).split(" | ")
-    assert init[2] == "<u>25.00</u> ± 0.00"
+    assert init[2].startswith("<u>25.00</u> [0.00, ")
     expert = next(l for l in md.splitlines() if l.startswith("| Expert (privileged) |"))
-    assert "100.00 ± 0.00" in expert and "**" not in expert
+    assert "100.00 [100.00, 100.00]" in expert and "**" not in expert
     assert f"Fixed Action — missing: {run_dir / 'eval' / 'fixed' / 'metrics.json'}" in md
+    assert "test tasks resampled with replacement" in md
+    diff = (out / "main_differences.md").read_text()
+    row = next(l for l in diff.splitlines() if l.startswith("| RecoverFly − BC init: SR |")).split(" | ")
+    assert re.fullmatch(r"\+33\.33 \[\S+, \S+\] p \d\.\d{3}", row[1])  # 58.33 - 25.00 on the same tasks
 
 
 def test_main_report_without_any_eval_raises(tmp_path):
@@ -55,9 +64,13 @@ def test_ablation_report_names_missing_variant(tmp_path):
     md = (tmp_path / "out" / "ablations.md").read_text()
     assert f"ID 3 — missing: {study / 'id3' / 'eval' / 'final' / 'metrics.json'}" in md
     row = next(l for l in md.splitlines() if l.startswith("| ID 1 |")).split(" | ")
-    assert row[1:3] == ["×", "×"] and row[3] == "**50.00** ± 0.00 (+25.00 ↑)"   # mean ± std (change)
-    assert row[6] == "**50.00** (+25.00 ↑) |"                                     # Avg.: no std
-    assert "- Full-split SR in %: mean ± population std over evaluation seeds 1, 42, 12345" in md
+    assert row[1:3] == ["×", "×"] and row[3] == "**50.00** [0.00, 100.00] (+25.00 ↑)"   # mean [CI] (change)
+    assert re.fullmatch(r"\*\*50\.00\*\* \[\S+, \S+\] \(\+25\.00 ↑\) \|", row[6])  # Avg.: splits stratified
+    assert "- Full-split SR in %: mean over evaluation seeds 1, 42, 12345" in md
+    diffs = (tmp_path / "out" / "ablations_differences.md").read_text()
+    assert "| ID 2 − ID 1 | +0.00 [" in diffs      # 0 and 2 solved instead of 0 and 1
+    assert "ID 3 − ID 2 | – | – |" in diffs        # ID 3 has episodes but no metrics: not compared
+    assert (tmp_path / "out" / "figures" / "ablations_differences_forest.png").is_file()
     row3 = next(l for l in md.splitlines() if l.startswith("| ID 3 |"))
     assert row3.count("–") == 4
     assert not (tmp_path / "out" / "ablations.tex").exists()
@@ -94,7 +107,7 @@ def test_sampling_report_names_fewer_seeds(tmp_path):
     report("sampling", [study], tmp_path / "out", formats=["md"])
     md = (tmp_path / "out" / "sampling.md").read_text()
     assert "Uniform Sampling — 2 of 3 seeds (missing seed 12345)" in md
-    assert "| Two-Stage Curriculum | **75.00** ± 0.00 | **75.00** ± 0.00 | **75.00** ± 0.00 | **75.00** |" in md
+    assert "| Two-Stage Curriculum | **75.00** [25.00, 100.00] | **75.00** [25.00, 100.00] | **75.00** [25.00, 100.00] |" in md
 
 
 def test_all_report_embeds_tables_and_figures(tmp_path, run_dir):
@@ -114,7 +127,13 @@ def test_all_report_embeds_tables_and_figures(tmp_path, run_dir):
         assert f"]({fig})" in text
         assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "**Comparison on the Test Seen set**" in text and "**Incremental ablation" in text
-    assert "| Seen | 25.00 ± 0.00 | **50.00** ± 0.00 |" in text
+    assert "| Seen | 25.00 [0.00, 75.00] | **50.00** [0.00, 100.00] |" in text
+    for fig in ("figures/learning_curves.png", "figures/split_sr.png", "figures/main_differences_forest.png"):
+        assert f"]({fig})" in text and (out / fig).stat().st_size > 0
+    assert "**The paper's claims at this benchmark's power**" in text
+    claims = (out / "claims.md").read_text()
+    assert "| Token-level PPO beats sequence-level PPO |" in claims
+    assert "no trajectory figure: the episodes hold no `trajectory` field" in text
     assert "ID 3 — missing:" in text
     for name in ("main_seen", "ablations", "ablations_replay", "ppo"):
         assert (out / f"{name}.tex").is_file() and (out / f"{name}.csv").is_file()
@@ -148,7 +167,7 @@ def test_configured_seeds_flag_a_run_with_fewer(tmp_path):
     report("main", [run], tmp_path / "b", formats=["md"], seeds=[1, 42, 12345])
     md = (tmp_path / "b" / "main_seen.md").read_text()
     assert "RecoverFly — 1 of 3 seeds (missing seed 42, 12345)" in md
-    assert "| RecoverFly | **62.75** | **25.00** |" in md      # one seed: no ± shown
+    assert "| RecoverFly | **62.75** [" in md      # one evaluation seed: an interval over tasks, no ±
 
 
 def test_seed_on_part_of_the_split_is_named_not_averaged(tmp_path):
@@ -162,4 +181,4 @@ def test_seed_on_part_of_the_split_is_named_not_averaged(tmp_path):
     md = (tmp_path / "out" / "main_seen.md").read_text()
     assert "RecoverFly — incomplete seed 42 (1 of 4 episodes) left out of the mean" in md
     final = next(l for l in md.splitlines() if l.startswith("| RecoverFly |")).split(" | ")
-    assert final[2] == "**50.00** ± 0.00"       # seeds 1 and 12345; with seed 42's 100% it would be 66.67
+    assert final[2].startswith("**50.00** [")  # seeds 1 and 12345; with seed 42's 100% it would be 66.67

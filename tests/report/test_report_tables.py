@@ -243,7 +243,8 @@ def test_study_tables_show_std_and_seeds(helpers):
     assert (cell.value, cell.std, round(cell.delta, 2)) == (48.17, 2.25, 0.21)
     assert t.rows[0].cells[col(t, "seen")].std == 1.5
     assert t.rows[1].cells[col(t, "avg")].std is None
-    assert "Full-split SR in %: mean ± population std over evaluation seeds 1, 42, 12345" in t.notes[0]
+    assert "Full-split SR in %: mean over evaluation seeds 1, 42, 12345" in t.notes[0]
+    assert "± population std over them only where no interval" in t.notes[0]
     s = sampling_table([v], init=init)
     assert s.rows[1].cells[col(s, "unseen-map")].std == 2.25 and "seeds 1, 42, 12345" in s.notes[0]
     p = ppo_table([init, v])

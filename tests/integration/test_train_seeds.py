@@ -1,0 +1,43 @@
+"""`pipeline --train-seeds`: one RL run per training seed from the same init, pooled in the report."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+from typer.testing import CliRunner
+
+from recoverfly.cli import app
+
+runner = CliRunner()
+
+
+def test_pipeline_trains_every_seed_from_one_init_and_pools_them(tiny_run, tmp_path):
+    overrides, cfg = tiny_run
+    run_dir = tmp_path / "run"
+    for part in ("data", "init"):  # the shared dataset and initial policy, already made
+        shutil.copytree(cfg.run_dir / part, run_dir / part)
+    args = ["pipeline", "-c", "tiny", "--out", str(run_dir), "--seeds", "1", "--train-seeds", "0,1"]
+    for o in [*overrides[1:], "ppo.rollout_epochs=1", "curriculum.stage2=null"]:
+        args += ["--set", o]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    # seed 0 (= run.seed) keeps the single-seed paths, seed 1 has its own directory
+    assert json.loads((run_dir / "train_seeds.json").read_text()) == {"seeds": {"0": ".", "1": "seed1"}}
+    for sdir in (run_dir, run_dir / "seed1"):
+        assert (sdir / "stage1" / "policy").is_dir() and (sdir / "eval" / "final" / "metrics.json").is_file()
+        assert not (sdir / "stage2").exists()
+    assert not (run_dir / "seed0").exists() and not (run_dir / "seed1" / "init").exists()
+    starts = [json.loads((d / "stage1" / "train_meta.json").read_text()) for d in (run_dir, run_dir / "seed1")]
+    assert starts[0] != starts[1]  # another seed, another run
+    logs = [(d / "stage1" / "log.jsonl").read_text() for d in (run_dir, run_dir / "seed1")]
+    assert logs[0] != logs[1]
+    diff = (run_dir / "report" / "main_differences.md").read_text()
+    assert "training seeds 0, 1 (RecoverFly)" in diff
+    saved = json.loads((run_dir / "report" / "metrics.json").read_text())
+    assert set(saved["main_differences"]["final-init/seen/full/SR"]["seed_means"]) == {"0", "1"}
+
+    before = {p: p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file() and "report" not in p.parts}
+    res = runner.invoke(app, args)  # everything up to date: skipped
+    assert res.exit_code == 0, res.output
+    assert all(p.stat().st_mtime_ns == t for p, t in before.items())
