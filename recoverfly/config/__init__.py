@@ -106,7 +106,9 @@ class RecoverflyConfig(Section):
 
         path = Path(directory) / CONFIG_FILE
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_text(path, self.to_yaml())
+        text = self.to_yaml()
+        if not path.is_file() or path.read_text() != text:  # an up-to-date output stays untouched
+            write_text(path, text)
         return path
 
     def section_hash(self, *sections: str) -> str:

@@ -16,7 +16,7 @@ LOG_FIELDS: dict[str, tuple[str, ...]] = {
     "kl_ref": ("train/kl_ref", "kl_ref"),
     "entropy": ("train/entropy", "entropy"),
     "clip_frac": ("train/clip_frac", "clip_frac"),
-    "budget_share": ("rollout/budget_share", "budget_share"),
+    "budget_share": ("curriculum/budget_share", "budget_share"),
 }
 CURVES: dict[str, str] = {  # learning-curve panels: field -> axis label
     "success_rate": "training success rate",

@@ -1,8 +1,8 @@
 """Table models and the builders of the paper's tables from loaded metrics.
 
 A `Table` is plain data (columns with optional grouped headers, rows of `Cell`s carrying a
-value, std or 95% CI, change, p-value and bold/underline flags); `report/render.py` turns it into rich, Markdown,
-LaTeX or CSV. Builders never drop a missing or incomplete input: the row stays, its cells show
+value, std or 95% CI, change, p-value and bold/underline flags); `report/render.py` turns it
+into rich, Markdown, LaTeX or CSV. Builders never drop a missing or incomplete input: the row stays, its cells show
 "–" and the row's note names what is missing, so nothing is silently averaged.
 """
 
@@ -239,7 +239,8 @@ def _train_seeds_text(entries: Sequence[Entry]) -> str:
     parts = {", ".join(seeds): [] for _, seeds in multi}
     for label, seeds in multi:
         parts[", ".join(seeds)].append(label)
-    return "; ".join(f"training seeds {k} ({', '.join(v)})" for k, v in parts.items()) + "; one for the others"
+    rest = "; one for the others" if len(multi) < len({e.label for e in entries}) else ""
+    return "; ".join(f"training seeds {k} ({', '.join(v)})" for k, v in parts.items()) + rest
 
 
 def ci_note(entries: Sequence[Entry]) -> str:
