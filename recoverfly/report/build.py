@@ -323,6 +323,9 @@ def replay_section(run_dirs: Sequence[Path], fig_dir: Path | None = None) -> Sec
     if base_eps is not None and new_eps is not None:
         by_split: dict[str, Any] = transitions_by_split(base_eps, new_eps)
         notes.append(f"Baseline episodes: {base.episodes}; new episodes: {new.episodes}")
+        several = [e.label for e in (base, new) if e.train_dir is not None and len(seed_runs(e.train_dir)) > 1]
+        if several:
+            notes.append(f"{', '.join(several)}: the run's own training seed only (not pooled over its seeds)")
     else:
         by_split = {s: None for s in (*TEST_SPLIT_NAMES, "all")}
     title = f"Paired outcome transitions: {base.label} → {new.label}"
