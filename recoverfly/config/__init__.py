@@ -44,7 +44,6 @@ class RunConfig(Section):
     num_workers: int = Field(0, ge=0, description="env worker processes for evaluation and rollouts; 0 = in-process")
     tensorboard: bool = Field(False, description="also write training scalars for TensorBoard (needs `tensorboard`)")
 
-
     @field_validator("train_seeds")
     @classmethod
     def _distinct_train_seeds(cls, seeds: list[int] | None) -> list[int] | None:
