@@ -71,6 +71,17 @@ def test_lora_adapts_the_language_model_only(vlm):
     assert not policy.vision_frozen and not any(p.requires_grad for p in vision_tower(policy.backbone).parameters())
 
 
+def test_the_update_reuses_a_vlms_visual_tokens_under_lora(vlm):
+    cfg, policy = vlm
+    enable_lora(policy, cfg.policy.lora)
+    inputs = build_inputs(policy, make_obs(4))
+    out = act(policy, inputs, generator=torch.Generator().manual_seed(0))
+    assert out.visual is not None and out.visual.shape[1] == policy.num_visual_tokens
+    fresh = evaluate_actions(policy, inputs, out.tokens, out.mask)
+    cached = evaluate_actions(policy, inputs, out.tokens, out.mask, visual=out.visual)
+    assert torch.equal(fresh.log_dists, cached.log_dists) and torch.equal(fresh.values, cached.values)
+
+
 def test_checkpoint_round_trip(vlm, tmp_path):
     cfg, policy = vlm
     enable_lora(policy, cfg.policy.lora)
