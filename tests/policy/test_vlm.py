@@ -166,3 +166,15 @@ def test_the_aerialvla_preset_needs_a_path_and_then_runs_a_vlm(tiny_vlms):
     assert linear and adapted == linear
     out = act(policy, build_inputs(policy, make_obs(2)), greedy=True)
     assert all(a["invalid"] == 0 for a in out.actions)
+
+
+def test_without_a_saved_processor_the_views_are_resized_for_the_tower(tiny_vlms, tmp_path):
+    import shutil
+
+    bare = tmp_path / "bare"
+    shutil.copytree(tiny_vlms["llava"], bare, ignore=shutil.ignore_patterns("preprocessor_config.json"))
+    policy = build_policy(vlm_cfg(bare), TEXTS, seed=0)
+    with_processor = build_policy(vlm_cfg(tiny_vlms["llava"]), TEXTS, seed=0)
+    assert policy.image_processor is None
+    pixels = build_inputs(policy, make_obs(2)).pixels
+    assert policy.visual_tokens(pixels).shape == with_processor.visual_tokens(pixels).shape
