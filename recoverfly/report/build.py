@@ -396,8 +396,8 @@ def _targets(run_dir: Path) -> dict[str, tuple[float, float]]:
 
 def trajectory_cases(base: Sequence[dict], new: Sequence[dict], targets: dict[str, tuple[float, float]],
                      count: int = 4) -> list[dict]:
-    """Up to `count` tasks both policies played with recorded trajectories (the same
-    evaluation seed), one per split in turn, preferring those the new policy solved and the
+    """Up to `count` distinct tasks both policies played with recorded trajectories (the same
+    evaluation seed), one per split first, preferring those the new policy solved and the
     baseline did not (as the paper's figure shows), then any other."""
     index = {(str(r["episode_id"]), int(r["seed"])): r for r in base if r.get("trajectory")}
     pairs = [(index[k], r) for r in new if r.get("trajectory")
@@ -408,7 +408,11 @@ def trajectory_cases(base: Sequence[dict], new: Sequence[dict], targets: dict[st
         if b["split"] not in splits_used:
             chosen.append((b, n))
             splits_used.append(b["split"])
-    chosen += [p for p in pairs if p not in chosen]
+    ids = {b["episode_id"] for b, _ in chosen}
+    for b, n in pairs:  # then other tasks, each once
+        if b["episode_id"] not in ids:
+            chosen.append((b, n))
+            ids.add(b["episode_id"])
     outcome = {True: "success"}
     return [{"title": f"{b['split']} {b['episode_id']} (seed {b['seed']})", "paths": (b["trajectory"], n["trajectory"]),
              "target": targets.get(str(b["episode_id"])),

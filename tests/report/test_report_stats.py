@@ -98,3 +98,5 @@ def test_trajectory_figure_from_the_episodes_field(tmp_path):
     # tasks the final policy solved and the initial one did not come first, one per split
     assert [c["title"].split()[1] for c in cases[:3]] == [f"{s}-1" for s in SPLIT_FILES]
     assert cases[0]["outcomes"] == ("collision", "success")
+    titles = [c["title"].split()[1] for c in cases]
+    assert len(cases) == 4 and len(set(titles)) == 4  # distinct tasks, not the same task under another seed
