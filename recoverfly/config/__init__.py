@@ -38,7 +38,7 @@ class RunConfig(Section):
                           "run's own paths, another S goes to RUN/seedS/")
     device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1, ... (under torchrun: each rank's LOCAL_RANK GPU)")
     dtype: Literal["float32", "bfloat16"] = Field(
-        "float32", description="bfloat16: a loaded backbone stored in bf16 and forwards autocast on CUDA; "
+        "float32", description="bfloat16: the backbone stored in bf16 and forwards autocast on CUDA; "
                                "log-probs, KL and the value head stay fp32")
     threads: int | None = Field(None, ge=1, description="torch CPU threads; None keeps torch's choice")
     num_workers: int = Field(0, ge=0, description="env worker processes for evaluation and rollouts; 0 = in-process")

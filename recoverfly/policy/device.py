@@ -3,7 +3,7 @@
 Pure decisions (which device string, which backend, which autocast dtype) are plain functions,
 so the CUDA branches are tested on a CPU-only machine; only `check_device` asks torch.
 
-`run.dtype: bfloat16` stores a loaded backbone in bf16 (a 7B model in 14 GB) and, on CUDA,
+`run.dtype: bfloat16` stores the backbone in bf16 (a 7B model in 14 GB) and, on CUDA,
 runs every forward under `torch.autocast(bfloat16)`; the action logits, log-probs, the KL and
 the value head stay in fp32 (`VlaPolicy.action_logits` / `value` cast), and peft keeps the
 LoRA weights in fp32 (its `autocast_adapter_dtype`).

@@ -100,7 +100,7 @@ def build_backbone(cfg: PolicyConfig, tokenizer: PreTrainedTokenizerBase, dtype:
             eos_token_id=tokenizer.eos_token_id,
         )
         config._attn_implementation = cfg.attn_implementation
-        lm = LlamaForCausalLM(config)
+        lm = LlamaForCausalLM(config).to(torch_dtype(dtype))
     for config in {id(c): c for c in (lm.config, lm.config.get_text_config())}.values():
         config.pad_token_id = tokenizer.pad_token_id
         config.eos_token_id = tokenizer.eos_token_id
