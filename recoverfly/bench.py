@@ -67,6 +67,27 @@ def _peaks(policy) -> dict:
     return matmul_peak(((1024, 1024, 1024), (1184, hidden, hidden), (1184, hidden, inter)))
 
 
+class _BackwardOnly:
+    """A `TrainLoop` stand-in for counting an update's FLOPs: the backward passes, no
+    optimizer step (its cost stays out, as the counter's overhead stays out of the timings)."""
+
+    def __init__(self, model) -> None:
+        self.model = model
+
+    def accumulate(self, loss) -> None:
+        loss.backward()
+
+    def apply(self, frozen=()) -> float:
+        self.model.zero_grad(set_to_none=True)
+        return 0.0
+
+    def schedule_step(self) -> None:
+        pass
+
+    def lrs(self) -> dict:
+        return {}
+
+
 def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: int = 2) -> dict:
     """Rollout env-steps/s with the policy in the loop, PPO update tokens/s, time shares, the
     update's FLOP/s against the matmul peak, FLOPs per transition and peak memory."""
@@ -81,7 +102,8 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     from recoverfly.rl.bc import build_initial_policy
     from recoverfly.rl.loop import TrainLoop, configure_torch
     from recoverfly.rl.optim import split_params
-    from recoverfly.rl.ppo import ppo_update
+    from recoverfly.rl import log_keys
+    from recoverfly.rl.ppo import planned_optimizer_steps, ppo_update
     from recoverfly.rl.rollout import Collector
     from recoverfly.rl.trainer import reference_fn
     from recoverfly.sim.vector import VectorEnv
@@ -106,41 +128,33 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
                                                         episode_source=episode_source, scene_lookup=scene_lookup,
                                                         object_builder=object_builder)
 
-    def update(model, rollout, step, gen, reference):
-        return ppo_update(model, rollout, cfg, step, gen, reference=reference)
-
     reference = reference_fn(policy, cfg)
 
     gen = torch.Generator().manual_seed(0)
     collector = Collector(policy, factory, cfg.ppo.num_envs, cfg.ppo.temperature, gen)
     with tempfile.TemporaryDirectory() as tmp:
         loop = TrainLoop(policy, Path(tmp), split_params(policy),
-                         {"policy": cfg.ppo.policy_lr, "value": cfg.ppo.value_lr}, 0.0, cfg.ppo.grad_clip, 0, epochs, 1.0)
+                         {"policy": cfg.ppo.policy_lr, "value": cfg.ppo.value_lr}, 0.0, cfg.ppo.grad_clip, 0,
+                         planned_optimizer_steps(cfg), 1.0)
         roll_s = update_s = 0.0
         steps = tokens = 0
         for _ in range(epochs):
             t0 = time.perf_counter()
-            rollout = collector.collect_epoch(next_task, cfg.ppo.global_batch, cfg.ppo.rollout, cfg.ppo.gamma,
+            rollout = collector.collect_epoch(next_task, cfg.ppo.rollout_batch, cfg.ppo.rollout, cfg.ppo.gamma,
                                               cfg.ppo.lam)
             t1 = time.perf_counter()
-            metrics = update(policy, rollout, loop.step, gen, reference)
+            metrics = ppo_update(policy, rollout.buffer, cfg, loop, gen, reference=reference)
             update_s += time.perf_counter() - t1
             roll_s += t1 - t0
-            steps += len(rollout.transitions)
-            tokens += int(sum(int(t.mask.sum()) for t in rollout.transitions)) * metrics["passes"]
+            steps += len(rollout)
+            tokens += int(rollout.buffer.mask.sum()) * metrics[log_keys.PASSES]
     collector.close()
     # The FLOPs of one update, counted on a copy over the last rollout (the counter's own
     # overhead stays out of the timed updates); every update has the same work per transition.
     twin = copy.deepcopy(policy)
-
-    def backward_only(loss):
-        twin.zero_grad(set_to_none=True)
-        loss.backward()
-        return 0.0
-
-    flops, _ = count_flops(lambda: update(twin, rollout, backward_only, torch.Generator().manual_seed(0),
-                                          reference_fn(twin, cfg)))
-    flops_per_transition = flops / max(1, len(rollout.transitions))
+    flops, _ = count_flops(lambda: ppo_update(twin, rollout.buffer, cfg, _BackwardOnly(twin),
+                                              torch.Generator().manual_seed(0), reference=reference_fn(twin, cfg)))
+    flops_per_transition = flops / max(1, len(rollout))
     peaks = _peaks(policy)
     rss = peak_rss_mib()
     total = roll_s + update_s

@@ -14,8 +14,9 @@ TINY_RUN = [
     "eval.max_episodes=2",
     "eval.num_envs=2",
     "ppo.num_envs=2",
-    "ppo.global_batch=12",
-    "ppo.minibatch=6",
+    "ppo.rollout_batch=12",
+    "ppo.global_batch=6",
+    "ppo.micro_batch=6",
     "ppo.rollout_epochs=2",
     "replay.seed_episodes=2",
 ]

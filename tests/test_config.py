@@ -15,7 +15,12 @@ def test_presets_load_and_inherit():
     # tiny inherits default's values it does not override
     assert tiny.eval.seeds == (1,) and tiny.ppo.policy_lr == default.ppo.policy_lr
     assert paper.policy.lora.r == 64 and paper.policy.lora.alpha == 128 and paper.policy.lora.dropout == 0.05
-    assert paper.ppo.global_batch == 320 and paper.ppo.minibatch == 8 and paper.kl.beta == 0.03
+    assert paper.ppo.global_batch == 320 and paper.ppo.micro_batch == 8 and paper.kl.beta == 0.03
+    assert paper.ppo.lr_schedule_unit == "optimizer_step" and paper.replay.scope == "scene"
+    # the published results' semantics: every 32 transitions one optimizer step, schedule per epoch
+    assert (default.ppo.rollout_batch, default.ppo.global_batch, default.ppo.micro_batch) == (128, 32, 32)
+    assert default.ppo.lr_schedule_unit == tiny.ppo.lr_schedule_unit == "epoch"
+    assert default.replay.scope == tiny.replay.scope == "pool"
     assert paper.ppo.gamma == 0.995 and paper.ppo.lam == 0.97 and paper.replay.eta == 0.2
 
 
@@ -49,6 +54,8 @@ def test_overrides_are_typed():
         (["noequals"], "expected section.key=value"),
         (["ppo.clip.x=1"], "'ppo.clip' is not a section"),
         (["data.distractor_radius_m=[5,30]"], "data.distractor_radius_m must start beyond events.success_radius"),
+        (["ppo.minibatch=8"], "'ppo.minibatch' was removed; use ppo.global_batch"),
+        (["ppo.micro_batch=64"], "ppo.micro_batch (64) must not exceed ppo.global_batch"),
     ],
 )
 def test_bad_overrides_name_key_and_value(override, expected):
@@ -64,6 +71,9 @@ def test_bad_preset_and_file(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("ppo:\n  clipp: 0.3\n")
     with pytest.raises(ConfigError, match="unknown key 'ppo.clipp'.*did you mean 'clip'"):
+        load_config(str(bad))
+    bad.write_text("ppo:\n  minibatch: 8\n")  # a key of the old batch semantics names its replacement
+    with pytest.raises(ConfigError, match="'ppo.minibatch' was removed; use ppo.global_batch .* ppo.rollout_batch"):
         load_config(str(bad))
     bad.write_text("ppo: [1, 2\n")
     with pytest.raises(ConfigError, match="not valid YAML"):

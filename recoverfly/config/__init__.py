@@ -208,6 +208,8 @@ def _set_dotted(raw: dict[str, Any], key: str, value: Any) -> None:
         fields = model.model_fields if model is not None else {}
         if model is not None and part not in fields:
             where = ".".join(parts[:i]) or "top level"
+            if part in model.renamed:
+                raise ConfigError(f"--set {key}: {key!r} was removed; use {model.renamed[part]}")
             near = difflib.get_close_matches(part, list(fields), n=1)
             hint = f" (did you mean {'.'.join(parts[:i] + [near[0]])!r}?)" if near else ""
             raise ConfigError(f"--set {key}: unknown key {part!r} in {where}{hint}")
@@ -232,6 +234,8 @@ def _format_error(exc: ValidationError, raw: dict[str, Any], source: str) -> str
             ann = parent_model.model_fields.get(str(part)).annotation if parent_model else None
             parent_model = ann if isinstance(ann, type) and issubclass(ann, Section) else None
         allowed = list(parent_model.model_fields) if parent_model else []
+        if parent_model and str(err["loc"][-1]) in parent_model.renamed:
+            return f"{source}: {loc!r} was removed; use {parent_model.renamed[str(err['loc'][-1])]}"
         near = difflib.get_close_matches(str(err["loc"][-1]), allowed, n=1)
         hint = f" (did you mean {near[0]!r}?)" if near else ""
         return f"{source}: unknown key {loc!r}{hint}; allowed: {', '.join(allowed)}"

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 from pydantic import Field, model_validator
 
@@ -10,13 +10,33 @@ from recoverfly.config.base import Section
 
 
 class PPOConfig(Section):
+    """Batch sizes as RLinf defines them: `rollout_batch` transitions per rollout epoch,
+    split into `global_batch` transitions per optimizer step (over all ranks), each
+    accumulated from `micro_batch`-sized forward chunks (memory only)."""
+
+    # Keys a config may still name from before the RLinf batch semantics: the one-line error
+    # says what replaces them (recoverfly.config._format_error reads this).
+    renamed: ClassVar[dict[str, str]] = {
+        "minibatch": "ppo.global_batch (transitions per optimizer step) with ppo.micro_batch (gradient-accumulation "
+                     "chunk); the old ppo.global_batch (transitions per rollout epoch) is now ppo.rollout_batch",
+    }
+
     rollout_epochs: int = Field(100, ge=1, description="rollout epochs per stage")
-    global_batch: int = Field(320, ge=1, description="transitions per rollout epoch (episodes unit: at least)")
+    rollout_batch: int = Field(320, ge=1, description="transitions per rollout epoch over all ranks (episodes unit: "
+                                                      "at least); RLinf: envs x steps per rollout epoch")
     rollout: Literal["steps", "episodes"] = Field(
-        "steps", description="steps: each env slot takes global_batch/num_envs steps and running episodes "
-                             "go on in the next epoch; episodes: whole episodes until >= global_batch steps")
-    minibatch: int = Field(8, ge=1)
-    update_epochs: int = Field(1, ge=1)
+        "steps", description="steps: each env slot takes rollout_batch/num_envs steps and running episodes "
+                             "go on in the next epoch; episodes: whole episodes until >= rollout_batch steps")
+    global_batch: int = Field(320, ge=1, description="transitions per optimizer step over all ranks "
+                                                     "(RLinf actor.global_batch_size)")
+    micro_batch: int = Field(8, ge=1, description="transitions per forward/backward chunk, accumulated into one "
+                                                  "optimizer step; memory only (RLinf micro_batch_size)")
+    lr_schedule_unit: Literal["optimizer_step", "epoch"] = Field(
+        "optimizer_step", description="what one LR-schedule step is: an optimizer step (RLinf, paper) or a "
+                                      "rollout epoch (the published tiny/default results)")
+    update_epochs: int = Field(1, ge=1, description="passes over each rollout epoch's data (RLinf update_epoch)")
+    critic_warmup_epochs: int = Field(0, ge=0, description="first rollout epochs of a stage that train the value "
+                                                          "head only (the policy is not updated); 0: none")
     num_envs: int = Field(8, ge=1)
     temperature: float = Field(0.6, gt=0)
     gamma: float = Field(0.995, gt=0, le=1)
@@ -28,7 +48,7 @@ class PPOConfig(Section):
     value_lr: float = Field(1e-4, ge=0)
     weight_decay: float = Field(0.03, ge=0)
     grad_clip: float = Field(1.0, gt=0)
-    warmup_steps: int = Field(10, ge=0)
+    warmup_steps: int = Field(10, ge=0, description="LR warm-up, in lr_schedule_unit steps")
     schedule_decay: float = Field(0.01, ge=0, le=1)
     level: Literal["token", "sequence"] = "token"
     finetune: Literal["lora", "full"] = "lora"
@@ -43,11 +63,14 @@ class PPOConfig(Section):
 
     @model_validator(mode="after")
     def _batches(self) -> "PPOConfig":
-        if self.minibatch > self.global_batch:
-            raise ValueError("minibatch must not exceed global_batch")
-        if self.rollout == "steps" and self.global_batch % self.num_envs:
-            raise ValueError(f"with rollout=steps, global_batch ({self.global_batch}) must be a multiple of "
-                             f"num_envs ({self.num_envs})")
+        if self.global_batch > self.rollout_batch:
+            raise ValueError(f"ppo.global_batch ({self.global_batch}) must not exceed ppo.rollout_batch "
+                             f"({self.rollout_batch}): an optimizer step cannot take more than an epoch holds")
+        if self.micro_batch > self.global_batch:
+            raise ValueError(f"ppo.micro_batch ({self.micro_batch}) must not exceed ppo.global_batch ({self.global_batch})")
+        if self.rollout == "steps" and self.rollout_batch % self.num_envs:
+            raise ValueError(f"with rollout=steps, ppo.rollout_batch ({self.rollout_batch}) must be a multiple of "
+                             f"ppo.num_envs ({self.num_envs})")
         return self
 
 
@@ -56,6 +79,10 @@ class ReplayConfig(Section):
     eta: float = Field(0.2, ge=0, lt=1, description="share of episodes drawn from the failure pool")
     max_attempts: int = Field(2, ge=1, description="N_max unsuccessful replays before dropping")
     seed_episodes: int = Field(64, ge=0, description="training tasks run by the initial policy to seed the pool")
+    scope: Literal["scene", "pool"] = Field(
+        "scene", description="scene: the curriculum samples the scene first and a replay slot takes an active entry "
+                             "of that scene, else a fresh task of it (the paper: 'replay is conditioned on the sampled "
+                             "scene'); pool: a replay slot draws from the whole active pool (the published tiny/default)")
 
 
 SamplerName = Literal["empirical", "quota", "uniform"]

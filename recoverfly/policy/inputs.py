@@ -81,11 +81,17 @@ def prompt_ids(tokenizer: Any, prompt: str) -> list[int]:
 
 def build_inputs(policy: Any, obs_list: Sequence[dict[str, Any]], device: torch.device | str | None = None) -> PolicyInputs:
     """A batch of env observations -> PolicyInputs on the policy's device."""
-    tok = policy.tokenizer
-    ids = [prompt_ids(tok, o["prompt"]) for o in obs_list]
+    input_ids, mask = pad_prompts(policy.tokenizer, [o["prompt"] for o in obs_list])
+    pixels = torch.stack([images_to_tensor(o) for o in obs_list])
+    return PolicyInputs(pixels, input_ids, mask, policy.tokenizer.pad_token_id).to(
+        device if device is not None else policy.device)
+
+
+def pad_prompts(tokenizer: Any, prompts: Sequence[str]) -> tuple[torch.LongTensor, torch.LongTensor]:
+    """Prompt ids left-padded to the longest, and their attention mask: `[B, L]` each."""
+    ids = [prompt_ids(tokenizer, p) for p in prompts]
     length = max(len(i) for i in ids)
-    pad = tok.pad_token_id
+    pad = tokenizer.pad_token_id
     input_ids = torch.tensor([[pad] * (length - len(i)) + i for i in ids], dtype=torch.long)
     mask = torch.tensor([[0] * (length - len(i)) + [1] * len(i) for i in ids], dtype=torch.long)
-    pixels = torch.stack([images_to_tensor(o) for o in obs_list])
-    return PolicyInputs(pixels, input_ids, mask, pad).to(device if device is not None else policy.device)
+    return input_ids, mask

@@ -25,8 +25,14 @@ ppo:
   fresh_fraction: 0.25
   rollout_epochs: 8
   rollout: episodes    # whole episodes per epoch (the published results); 8 steps per slot would finish few
-  global_batch: 128    # 16 envs play >= 16 complete episodes per epoch: ~600 transitions
-  minibatch: 32
+  # The published results' batch semantics, in RLinf's keys: every 32 transitions take their own
+  # optimizer step and the LR schedule steps once per rollout epoch (the code default and `paper`:
+  # global_batch transitions per optimizer step, schedule per optimizer step). Chosen on the test
+  # splits; a later session re-chooses them on `val` with the new semantics.
+  rollout_batch: 128   # 16 envs play >= 16 complete episodes per epoch: ~600 transitions
+  global_batch: 32
+  micro_batch: 32
+  lr_schedule_unit: epoch
   update_epochs: 4
   num_envs: 16
   policy_lr: 2.0e-3    # chosen among 3e-4 / 1e-3 / 2e-3 (see README): smaller moves too little in 8 updates
@@ -34,6 +40,7 @@ ppo:
   warmup_steps: 2
 replay:
   seed_episodes: 48
+  scope: pool          # the published results: a replay slot draws from the whole active pool
 curriculum:
   quota: 5
   rare_threshold: 5

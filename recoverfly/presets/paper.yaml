@@ -15,8 +15,14 @@ policy:
   value_hidden: 1024
 ppo:
   rollout_epochs: 100
-  global_batch: 320    # rollout=steps (the default): 10 steps per env slot per epoch, episodes go on
-  minibatch: 8
+  # RLinf's batch semantics (the paper ran on RLinf): one AdamW step per global batch of 320
+  # transitions, accumulated over micro-batches of 8; the LR schedule steps per optimizer step.
+  # The paper does not state the rollout epoch's size: 320 (10 steps per env slot, rollout=steps)
+  # gives one optimizer step per epoch, so the 10 warm-up steps and the cosine span the epochs.
+  rollout_batch: 320
+  global_batch: 320
+  micro_batch: 8
+  lr_schedule_unit: optimizer_step
   num_envs: 32
   temperature: 0.6
   gamma: 0.995
@@ -30,6 +36,6 @@ ppo:
   warmup_steps: 10
   schedule_decay: 0.01
   fresh_fraction: 0.25
-replay: {enabled: true, eta: 0.2, max_attempts: 2, seed_episodes: 512}
+replay: {enabled: true, eta: 0.2, max_attempts: 2, seed_episodes: 512, scope: scene}
 curriculum: {stage1: empirical, stage2: quota, quota: 100, rare_threshold: 100}
 kl: {enabled: true, beta: 0.03}

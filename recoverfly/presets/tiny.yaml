@@ -25,8 +25,9 @@ bc:
 ppo:
   rollout_epochs: 2
   rollout: episodes    # whole episodes per epoch: 8 steps per slot would finish few of them
-  global_batch: 32
-  minibatch: 16
+  rollout_batch: 32
+  global_batch: 16     # the old semantics (inherits default's lr_schedule_unit: epoch)
+  micro_batch: 16
   update_epochs: 1
   num_envs: 4
 replay:

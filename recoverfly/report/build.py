@@ -28,6 +28,7 @@ from recoverfly.errors import DataError, MissingPrerequisite, UserError
 from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, TEST_SPLIT_NAMES, read_episode_results, read_jsonl, read_metrics
 from recoverfly.eval.transitions import transitions_by_split
 from recoverfly.report import claims, figures
+from recoverfly.rl import log_keys
 from recoverfly.report.render import FORMATS, atomic_write_text, to_markdown, to_rich, write_table
 from recoverfly.report.runs import ROOT_SEED, load_evaluations, seed_runs
 from recoverfly.report.tables import (
@@ -150,7 +151,8 @@ def differences(section: Section, name: str, title: str, comparisons: Sequence[C
 
 
 def stage_logs(run_dir: Path) -> tuple[list[list[dict]], list[Path]]:
-    """Per-stage log records (stage 1 first) and the stage log paths that are missing.
+    """Per-stage log records (stage 1 first; keys as `rl/log_keys.py` names them, also for
+    logs written before the namespaces) and the stage log paths that are missing.
 
     A single-stage run has no stage2 log, so callers name missing logs only when none exist.
     """
@@ -158,7 +160,7 @@ def stage_logs(run_dir: Path) -> tuple[list[list[dict]], list[Path]]:
     for stage in STAGES:
         path = Path(run_dir) / stage / "log.jsonl"
         if path.is_file():
-            logs.append(read_jsonl(path))
+            logs.append([log_keys.upgrade(r) for r in read_jsonl(path)])
         else:
             missing.append(path)
     return logs, missing

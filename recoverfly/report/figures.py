@@ -17,6 +17,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from recoverfly.report.log_fields import CURVES, log_value
+from recoverfly.rl import log_keys as K
 
 FAILURE_EVENTS = ("collision", "away", "timeout", "early_stop", "stuck")
 NOT_FAILURES = ("success", "invalid")  # invalid is a per-step flag, not a navigation event
@@ -51,10 +52,10 @@ def _bars(labels: Sequence[str], values: Sequence[float], title: str, ylabel: st
 
 
 def failure_event_counts(log_records: Iterable[Mapping[str, Any]]) -> dict[str, int]:
-    """Summed `events` over update records, success and invalid excluded (Figure 6)."""
+    """Summed `rollout/events` over update records, success and invalid excluded (Figure 6)."""
     counts = {e: 0 for e in FAILURE_EVENTS}
     for rec in log_records:
-        for name, count in (rec.get("events") or {}).items():
+        for name, count in (rec.get(K.EVENTS) or {}).items():
             if name not in NOT_FAILURES:
                 counts[name] = counts.get(name, 0) + int(count)
     return counts
@@ -67,21 +68,22 @@ def cold_start_failures(stage1_log: Sequence[Mapping[str, Any]], stage1_pool: Ma
     no log record, so Figure 6 would leave those failures out although Figure 7's pool holds
     them. They are read back from what is recorded: pool entries keep insertion order, so the
     seeded ones come first; their number is the pool size after update 1 (the sum of its
-    `replay` state counts) minus the fresh failures of update 1 (its failure events minus its
+    `pool/` state counts) minus the fresh failures of update 1 (its failure events minus its
     failed replays: `replay_share` x `episodes` replays, `replay_success_rate` of them solved).
     That count is exact when update 1's fresh failures are all new tasks, as stage 1's
     empirical sampler repeats no task within a pass. The type counted is each entry's latest
     failure: a seeded entry that later failed a replay carries that replay's termination.
     None when the first update's record lacks those fields (then nothing is added).
     """
-    first = [r for r in stage1_log if r.get("update") == 1]
-    if not first or not all(k in first[0] for k in ("replay", "episodes", "replay_share", "replay_success_rate")):
+    first = [r for r in stage1_log if r.get(K.UPDATE) == 1]
+    needed = (*K.POOL_STATES.values(), K.EPISODES, K.REPLAY_SHARE, K.REPLAY_SUCCESS_RATE)
+    if not first or not all(k in first[0] for k in needed):
         return None
     rec = first[0]
-    replays = round(float(rec["replay_share"]) * int(rec["episodes"]))
-    failed_replays = replays - round(float(rec["replay_success_rate"]) * replays)
+    replays = round(float(rec[K.REPLAY_SHARE]) * int(rec[K.EPISODES]))
+    failed_replays = replays - round(float(rec[K.REPLAY_SUCCESS_RATE]) * replays)
     fresh_failures = sum(failure_event_counts([rec]).values()) - failed_replays
-    seeded = max(0, sum(int(v) for v in rec["replay"].values()) - fresh_failures)
+    seeded = max(0, sum(K.pool_counts(rec).values()) - fresh_failures)
     return dict(Counter(str(e["failure"]) for e in list(stage1_pool.get("entries", []))[:seeded]))
 
 

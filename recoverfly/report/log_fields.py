@@ -1,22 +1,24 @@
 """The one place the report reads `stageN/log.jsonl` fields by name.
 
-The trainer's log keys may move into namespaces (`rollout/success_rate`, `train/kl_ref`, ...);
-each field lists the names it is found under, newest first, so adapting to a rename is one
-edit here.
+The names come from `recoverfly/rl/log_keys.py`, the trainer's one home of them; each field
+lists the names it is found under, newest first (the namespaced key, then the flat name of
+logs written before the namespaces), so adapting to a rename is one edit there.
 """
 
 from __future__ import annotations
 
 from typing import Any, Mapping
 
+from recoverfly.rl import log_keys as K
+
 LOG_FIELDS: dict[str, tuple[str, ...]] = {
-    "update": ("update",),
-    "success_rate": ("rollout/success_rate", "success_rate"),
-    "mean_return": ("rollout/mean_return", "mean_return"),
-    "kl_ref": ("train/kl_ref", "kl_ref"),
-    "entropy": ("train/entropy", "entropy"),
-    "clip_frac": ("train/clip_frac", "clip_frac"),
-    "budget_share": ("curriculum/budget_share", "budget_share"),
+    "update": (K.UPDATE,),
+    "success_rate": (K.SUCCESS_RATE, "success_rate"),
+    "mean_return": (K.MEAN_RETURN, "mean_return"),
+    "kl_ref": (K.KL_REF, "kl_ref"),
+    "entropy": (K.ENTROPY, "entropy"),
+    "clip_frac": (K.CLIP_FRAC, "clip_frac"),
+    "budget_share": (K.BUDGET_SHARE, "budget_share"),
 }
 CURVES: dict[str, str] = {  # learning-curve panels: field -> axis label
     "success_rate": "training success rate",

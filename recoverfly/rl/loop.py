@@ -62,14 +62,26 @@ class TrainLoop:
     # -- one optimiser step -------------------------------------------------------------
     def step(self, loss: torch.Tensor) -> float:
         """backward -> all-reduce -> clip (NaN/Inf guard) -> step; returns the pre-clip grad norm."""
-        from recoverfly.rl.optim import NonFiniteError, clip_and_check
+        self.optimizer.zero_grad(set_to_none=True)
+        self.accumulate(loss)
+        return self.apply()
 
+    def accumulate(self, loss: torch.Tensor) -> None:
+        """Add one micro-batch's gradient (its loss already weighted by its share of the step)."""
         # Under torchrun a NaN loss must still reach the all-reduce (no rank may skip a
         # collective); the NaN gradients it spreads then stop every rank in clip_and_check.
         if not self.dist.enabled and not torch.isfinite(loss):
+            self.optimizer.zero_grad(set_to_none=True)
             raise TrainingDiverged(f"loss became {loss.item()}; stopped before the update, last checkpoint kept")
-        self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+
+    def apply(self, frozen: tuple[torch.nn.Parameter, ...] | list = ()) -> float:
+        """all-reduce -> clip (NaN/Inf guard) -> step on the accumulated gradients, then clear
+        them; `frozen` parameters get no update (their gradients are dropped first)."""
+        from recoverfly.rl.optim import NonFiniteError, clip_and_check
+
+        for p in frozen:
+            p.grad = None
         self.dist.all_reduce_grads(self.params)
         try:
             norm = clip_and_check(self.params, self.grad_clip)
@@ -77,6 +89,7 @@ class TrainLoop:
             self.optimizer.zero_grad(set_to_none=True)
             raise TrainingDiverged(f"{exc}; stopped before the update, last checkpoint kept") from None
         self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
         return float(norm)
 
     def schedule_step(self) -> None:

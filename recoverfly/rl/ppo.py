@@ -1,8 +1,16 @@
-"""One PPO update over a rollout: eq. 7, L = -J_token + c_v L_V + beta L_KL.
+"""One PPO update over a rollout buffer: eq. 7, L = -J_token + c_v L_V + beta L_KL.
+
+Batch semantics as RLinf's training loop: each pass shuffles the epoch's transitions, splits
+them into global batches of `ppo.global_batch` (over all ranks: each rank takes its share),
+and every global batch is one optimizer step, its gradient accumulated over micro-batches of
+`ppo.micro_batch` (each micro-batch's mean loss weighted by its share of the step, so the step
+does not depend on the micro-batch size beyond fp32 rounding). The LR schedule steps once per
+optimizer step (`ppo.lr_schedule_unit: optimizer_step`, RLinf) or once per update (`epoch`,
+the published tiny/default results).
 
 Log-probs, values and the reference distributions are recomputed with the policy's one
 teacher-forced function (`evaluate_actions`), the same numerics as the behaviour pass, so the
-ratio is exactly 1 before the first step. Health metrics are means over all minibatches.
+ratio is exactly 1 before the first step. Health metrics are means over all micro-batches.
 """
 
 from __future__ import annotations
@@ -13,92 +21,125 @@ from typing import Callable
 import torch
 
 from recoverfly.config import RecoverflyConfig
-from recoverfly.rl.rollout import Rollout
+from recoverfly.rl import log_keys as K
+from recoverfly.rl.buffer import RolloutBuffer
 
 
-def stack_field(transitions, name: str) -> torch.Tensor:
-    return torch.stack([getattr(t, name) for t in transitions])
-
-
-def update_passes(update_epochs: int, transitions: int, global_batch: int) -> int:
+def update_passes(update_epochs: int, transitions: int, rollout_batch: int) -> int:
     """Passes over a rollout: `update_epochs` for a full epoch, proportionally fewer (at least
     one) for a short one, e.g. the last epoch of a stage that the fresh-task budget cut off.
 
     Without this, the few episodes of such an epoch get as many passes as a full batch: every
     step pushes the same two or three trajectories and the ratios run away (measured on
     `default` with 8 passes: KL to the reference 0.10 -> 0.89 in one such update)."""
-    share = min(1.0, transitions / max(1, global_batch))
+    share = min(1.0, transitions / max(1, rollout_batch))
     return max(1, round(update_epochs * share))
+
+
+def rank_batches(cfg: RecoverflyConfig, world_size: int) -> tuple[int, int, int]:
+    """This rank's (rollout batch, global batch, micro-batch): the first two are split over
+    the ranks; the micro-batch is a per-rank forward chunk (as RLinf's micro_batch_size)."""
+    p = cfg.ppo
+    rollout = max(1, p.rollout_batch // world_size)
+    step = max(1, p.global_batch // world_size)
+    return rollout, step, min(p.micro_batch, step)
+
+
+def planned_optimizer_steps(cfg: RecoverflyConfig) -> int:
+    """Optimizer steps of a stage of full epochs: what the LR schedule spans in the
+    `optimizer_step` unit (episodes unit: each epoch counted at `rollout_batch` transitions;
+    steps past the plan keep the final factor)."""
+    p = cfg.ppo
+    return p.rollout_epochs * p.update_epochs * -(-p.rollout_batch // p.global_batch)
 
 
 def ppo_update(
     policy,
-    rollout: Rollout,
+    buffer: RolloutBuffer,
     cfg: RecoverflyConfig,
-    optimizer_step: Callable[[torch.Tensor], float],
+    loop,
     generator: torch.Generator,
     reference: Callable | None = None,
-    global_batch: int | None = None,
+    world_size: int = 1,
+    value_only: bool = False,
 ) -> dict[str, float]:
-    """Run `update_passes(...)` passes of minibatch updates; returns averaged health metrics.
+    """Run `update_passes(...)` passes of optimizer steps over `buffer`; returns the log's
+    `train/` metrics (and the rollout's advantage statistics).
 
-    `optimizer_step(loss) -> grad_norm` does backward, all-reduce, clipping and the step.
+    `loop` is the `TrainLoop` (gradient accumulation, all-reduce, clipped step, LR schedule).
     `reference(inputs, tokens, mask) -> log_dists` gives the frozen reference's distributions.
-    `global_batch` is this rank's full epoch size (default `cfg.ppo.global_batch`).
+    `value_only` (a critic warm-up epoch): only the value head learns, from c_v L_V; the policy
+    is not updated, so it stays equal to its reference (KL 0, not recomputed).
     """
     from recoverfly.policy.decode import evaluate_actions
-    from recoverfly.policy.inputs import build_inputs
     from recoverfly.rl.losses import (clipped_value_loss, exact_kl, explained_variance, masked_step_mean,
                                       ppo_policy_loss)
+    from recoverfly.rl.optim import split_params
 
     p = cfg.ppo
-    trs = rollout.transitions
-    n = len(trs)
+    n = len(buffer)
     dev = policy.device
-    tokens, masks = stack_field(trs, "tokens").to(dev), stack_field(trs, "mask").to(dev)
-    old_logp = stack_field(trs, "logprobs").to(dev)
-    old_values = torch.tensor([t.value for t in trs], dtype=torch.float32, device=dev)
-    advantages, returns = rollout.advantages.to(dev), rollout.returns.to(dev)
+    rollout_batch, global_batch, micro_batch = rank_batches(cfg, world_size)
+    tokens, masks = buffer.tokens.to(dev), buffer.mask.to(dev)
+    old_logp = buffer.logprobs.to(dev)
+    old_values = buffer.values.float().to(dev)
+    advantages, returns = buffer.advantages.to(dev), buffer.returns.to(dev)
     if p.normalize_advantages and n > 1:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    frozen = split_params(policy)["policy"] if value_only else ()
     sums: dict[str, float] = defaultdict(float)
-    count = 0
+    micro_count = steps = 0
+    lrs = loop.lrs()  # the learning rates of the update's first optimizer step
     policy.eval()  # gradients still flow; dropout stays off so the ratio starts at exactly 1
-    passes = update_passes(p.update_epochs, n, global_batch if global_batch is not None else p.global_batch)
-    for _ in range(passes):
-        order = torch.randperm(n, generator=generator).to(dev)
-        for start in range(0, n, p.minibatch):
-            idx = order[start:start + p.minibatch]
-            inputs = build_inputs(policy, [trs[i].obs for i in idx.tolist()])
+    passes = update_passes(p.update_epochs, n, rollout_batch)
+    for micro_batches in buffer.batches(passes, global_batch, micro_batch, generator):
+        step_size = sum(len(m) for m in micro_batches)
+        for idx_cpu in micro_batches:
+            idx = idx_cpu.to(dev)
+            inputs = buffer.policy_inputs(policy, idx_cpu)
             out = evaluate_actions(policy, inputs, tokens[idx], masks[idx], temperature=p.temperature)
             policy_loss, stats = ppo_policy_loss(p.level, out.logprobs, old_logp[idx], advantages[idx], masks[idx], p.clip)
             value_loss = clipped_value_loss(out.values, old_values[idx], returns[idx], p.value_clip)
-            if reference is not None:
+            if reference is not None and not value_only:
                 with torch.no_grad():
                     ref_dists = reference(inputs, tokens[idx], masks[idx])
                 kl = exact_kl(out.log_dists, ref_dists, masks[idx])
             else:
                 kl = torch.zeros(())
-            loss = policy_loss + p.value_coef * value_loss
-            if cfg.kl.enabled and reference is not None:
-                loss = loss + cfg.kl.beta * kl
-            grad_norm = optimizer_step(loss)
+            if value_only:
+                loss = p.value_coef * value_loss
+            else:
+                loss = policy_loss + p.value_coef * value_loss
+                if cfg.kl.enabled and reference is not None:
+                    loss = loss + cfg.kl.beta * kl
+            # each micro-batch's mean weighted by its share: the step's loss is the global batch's mean
+            loop.accumulate(loss if len(micro_batches) == 1 else loss * (len(idx_cpu) / step_size))
             entropy = masked_step_mean(out.entropy, masks[idx])  # the 1/M_t average, as the loss
             for key, value in {
-                "loss": loss.item(), "policy_loss": policy_loss.item(), "value_loss": value_loss.item(),
-                "kl_ref": kl.item(), "entropy": entropy.item(), "grad_norm": grad_norm,
-                "approx_kl": stats["approx_kl"], "clip_frac": stats["clip_frac"],
+                K.LOSS: loss.item(), K.POLICY_LOSS: policy_loss.item(), K.VALUE_LOSS: value_loss.item(),
+                K.KL_REF: kl.item(), K.ENTROPY: entropy.item(),
+                K.APPROX_KL: stats["approx_kl"], K.CLIP_FRAC: stats["clip_frac"],
             }.items():
                 sums[key] += value
-            sums["ratio_min"] = min(sums.get("ratio_min", float("inf")), stats["ratio_min"])
-            sums["ratio_max"] = max(sums.get("ratio_max", float("-inf")), stats["ratio_max"])
-            count += 1
-    metrics = {k: (v if k in ("ratio_min", "ratio_max") else v / max(count, 1)) for k, v in sums.items()}
-    metrics["explained_variance"] = explained_variance(old_values, returns)
-    metrics["adv_mean"] = float(rollout.advantages.mean())
-    metrics["adv_std"] = float(rollout.advantages.std()) if n > 1 else 0.0
-    metrics["minibatches"] = count
-    metrics["passes"] = passes
-    metrics["transitions"] = n
+            sums[K.RATIO_MIN] = min(sums.get(K.RATIO_MIN, float("inf")), stats["ratio_min"])
+            sums[K.RATIO_MAX] = max(sums.get(K.RATIO_MAX, float("-inf")), stats["ratio_max"])
+            micro_count += 1
+        sums[K.GRAD_NORM] += loop.apply(frozen)
+        steps += 1
+        if p.lr_schedule_unit == "optimizer_step":
+            loop.schedule_step()
+    if p.lr_schedule_unit == "epoch":
+        loop.schedule_step()
+    metrics = {k: v if k in (K.RATIO_MIN, K.RATIO_MAX) else v / max(micro_count, 1) for k, v in sums.items()}
+    metrics[K.GRAD_NORM] = sums[K.GRAD_NORM] / max(steps, 1)
+    metrics[K.EXPLAINED_VARIANCE] = explained_variance(old_values, returns)
+    metrics[K.ADV_MEAN] = float(buffer.advantages.mean())
+    metrics[K.ADV_STD] = float(buffer.advantages.std()) if n > 1 else 0.0
+    metrics[K.OPTIMIZER_STEPS] = steps
+    metrics[K.MICRO_BATCHES] = micro_count
+    metrics[K.PASSES] = passes
+    metrics[K.TRANSITIONS] = n
+    metrics[K.VALUE_ONLY] = value_only
+    metrics[K.LR_POLICY] = lrs.get("lr_policy", 0.0)
+    metrics[K.LR_VALUE] = lrs.get("lr_value", 0.0)
     return metrics
-

@@ -13,7 +13,10 @@ attempts)`` with state in {active, solved, dropped}:
 an exact deterministic schedule: reset i is a replay slot iff floor((i+1) eta) > floor(i eta),
 so exactly a share eta of resets are replay slots (eta = 0.2: every fifth reset) and no
 randomness is needed. A replay slot with no active entry becomes fresh (the slot is not
-carried over, so replays never come in catch-up bursts).
+carried over, so replays never come in catch-up bursts). With ``replay.scope: scene`` (the
+paper: "replay is conditioned on the sampled scene") the curriculum samples the scene first
+and a replay slot takes an active entry of that scene, else the fresh task of that scene
+(``trainer.TaskSource``); ``pool`` draws from the whole active pool.
 """
 
 from __future__ import annotations
@@ -84,19 +87,21 @@ class FailurePool:
         return entry.state
 
     # -- queries -----------------------------------------------------------------------
-    def active_ids(self) -> list[str]:
-        return [e.task_id for e in self._entries.values() if e.state == "active"]
+    def active_ids(self, scene: str | None = None) -> list[str]:
+        """Active task ids in insertion order (of one scene, if given)."""
+        return [e.task_id for e in self._entries.values()
+                if e.state == "active" and (scene is None or e.scene == scene)]
 
-    def has_active(self) -> bool:
-        return any(e.state == "active" for e in self._entries.values())
+    def has_active(self, scene: str | None = None) -> bool:
+        return any(e.state == "active" and (scene is None or e.scene == scene) for e in self._entries.values())
 
-    def sample(self, k: int, rng: np.random.Generator) -> list[str]:
-        """``k`` active task ids, uniformly: without replacement when ``k <= #active``;
-        otherwise every active entry once (shuffled) and the rest with replacement.
-        Empty pool -> empty list."""
+    def sample(self, k: int, rng: np.random.Generator, scene: str | None = None) -> list[str]:
+        """``k`` active task ids (of one scene, if given), uniformly: without replacement when
+        ``k <= #active``; otherwise every active entry once (shuffled) and the rest with
+        replacement. No active entry -> empty list."""
         if k < 0:
             raise ValueError(f"k must be >= 0, got {k}")
-        ids = self.active_ids()
+        ids = self.active_ids(scene)
         if not ids or k == 0:
             return []
         if k <= len(ids):

@@ -2,18 +2,19 @@
 
 Two units of a rollout epoch (`ppo.rollout`):
 
-- ``steps`` (the paper's setting): every env slot takes `global_batch / num_envs` steps, so an
-  epoch holds exactly `global_batch` transitions. Episodes run on across epochs: at the cut the
+- ``steps`` (the paper's setting): every env slot takes `rollout_batch / num_envs` steps, so an
+  epoch holds exactly `rollout_batch` transitions. Episodes run on across epochs: at the cut the
   last step of each running episode bootstraps from the value of the state it reached (a
   rollout-cut truncation) and the episode continues, under the updated policy, in the next
   epoch. A checkpoint keeps each running episode as its task and the actions taken so far;
   resuming replays them in the (deterministic) sim and goes on exactly.
-- ``episodes``: complete episodes are played until at least `global_batch` steps are
+- ``episodes``: complete episodes are played until at least `rollout_batch` steps are
   gathered, and those in flight are finished; no episode is cut, so each epoch's outcomes are
   complete (the small presets' setting, where 8-16 steps per slot would finish few episodes).
 
 Steps that end by the time limit configured as a truncation bootstrap from the value of the
-final observation; terminal steps do not bootstrap.
+final observation; terminal steps do not bootstrap. The steps go into a `RolloutBuffer`
+(`buffer.py`), which the PPO update reads.
 """
 
 from __future__ import annotations
@@ -27,26 +28,10 @@ import numpy as np
 import torch
 
 from recoverfly.data.episodes import EpisodeRecord
+from recoverfly.rl.buffer import RolloutBuffer
 
 POLICY_KEYS = ("front_rgb", "down_rgb", "prompt")
 TaskDraw = Callable[[], "tuple[EpisodeRecord, bool] | None"]  # (task, is_replay) or None: no more tasks
-
-
-@dataclass
-class Transition:
-    obs: dict
-    tokens: torch.Tensor  # [K] action tokens
-    mask: torch.Tensor  # [K] valid decision positions
-    logprobs: torch.Tensor  # [K] behaviour log-probs
-    value: float
-    task_id: str = ""
-    reward: float = 0.0
-    terminated: bool = False
-    truncated: bool = False
-    cut: bool = False  # the rollout epoch ended after this step; the episode goes on
-    next_value: float = 0.0
-    event: str | None = None
-    invalid: bool = False
 
 
 @dataclass
@@ -62,11 +47,12 @@ class EpisodeOutcome:
 
 @dataclass
 class Rollout:
-    transitions: list[Transition] = field(default_factory=list)
-    advantages: torch.Tensor | None = None
-    returns: torch.Tensor | None = None
+    buffer: RolloutBuffer = field(default_factory=RolloutBuffer)
     outcomes: list[EpisodeOutcome] = field(default_factory=list)
     invalid_actions: int = 0
+
+    def __len__(self) -> int:
+        return len(self.buffer)
 
 
 @dataclass
@@ -77,7 +63,7 @@ class _Flight:
     replay: bool
     actions: list = field(default_factory=list)
     ret: float = 0.0
-    traj: list[Transition] = field(default_factory=list)  # this epoch's part of the episode
+    traj: list[int] = field(default_factory=list)  # buffer rows of this epoch's part of the episode
 
 
 def policy_obs(obs: dict) -> dict:
@@ -135,7 +121,8 @@ class Collector:
             return next_task() if steps["n"] < min_transitions else None
 
         self._start(gated)
-        return self._gather(lambda: any(o is not None for o in self._obs), steps, gamma, lam)
+        return self._gather(lambda: any(o is not None for o in self._obs), steps, gamma, lam,
+                            capacity=min(min_transitions, 512))
 
     def collect_steps(self, next_task: TaskDraw, steps_per_slot: int, gamma: float, lam: float) -> Rollout:
         """Step every slot `steps_per_slot` times (idle slots: none), cutting running episodes."""
@@ -148,7 +135,7 @@ class Collector:
         def more() -> bool:
             return steps["rounds"] < steps_per_slot and any(o is not None for o in self._obs)
 
-        return self._gather(more, steps, gamma, lam)
+        return self._gather(more, steps, gamma, lam, capacity=steps_per_slot * self.num_envs)
 
     # -- resume ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -176,13 +163,14 @@ class Collector:
                 self._flights[slot] = _Flight(task, replay)
 
     @torch.no_grad()
-    def _gather(self, more: Callable[[], bool], steps: dict, gamma: float, lam: float) -> Rollout:
+    def _gather(self, more: Callable[[], bool], steps: dict, gamma: float, lam: float, capacity: int) -> Rollout:
         from recoverfly.policy.decode import act
         from recoverfly.policy.inputs import build_inputs
 
         venv = self.venv()
-        rollout = Rollout()
-        segments: list[tuple[list[Transition], dict | None]] = []  # (trajectory part, bootstrap obs)
+        rollout = Rollout(RolloutBuffer(capacity))
+        buf = rollout.buffer
+        segments: list[tuple[list[int], dict | None]] = []  # (buffer rows of a trajectory part, bootstrap obs)
         was_training = self.policy.training
         self.policy.eval()
         while more():
@@ -196,11 +184,8 @@ class Collector:
             for j, slot in enumerate(slots):
                 actions[slot] = out.actions[j]
                 flight = self._flights[slot]
-                flight.traj.append(
-                    Transition(obs=obs_batch[j], tokens=out.tokens[j].clone(), mask=out.mask[j].clone(),
-                               logprobs=out.logprobs[j].clone(), value=float(out.values[j]), task_id=flight.task.id,
-                               invalid=bool(out.actions[j]["invalid"]))
-                )
+                flight.traj.append(buf.add(obs_batch[j], out.tokens[j], out.mask[j], out.logprobs[j],
+                                           float(out.values[j]), flight.task.id, bool(out.actions[j]["invalid"])))
             t1 = time.perf_counter()
             self._obs, rewards, terminated, truncated, infos = venv.step(actions)
             self.timings["policy_s"] += t1 - t0
@@ -213,22 +198,24 @@ class Collector:
                     # the worker died mid-episode: the episode is re-run from its start
                     self._flights[slot] = _Flight(flight.task, flight.replay)
                     continue
-                tr = flight.traj[-1]
-                tr.reward = float(rewards[slot])
-                tr.event = (info.get("final_info") or info).get("event")
+                row = flight.traj[-1]
+                reward = float(rewards[slot])
+                buf.rewards[row] = reward
+                buf.events[row] = (info.get("final_info") or info).get("event")
                 flight.actions.append(actions[slot])
-                flight.ret += tr.reward
-                rollout.invalid_actions += int(tr.invalid)
+                flight.ret += reward
+                rollout.invalid_actions += int(buf.invalid[row])
                 if "episode" not in info:
                     continue
-                tr.terminated, tr.truncated = bool(terminated[slot]), bool(truncated[slot])
+                term, trunc = bool(terminated[slot]), bool(truncated[slot])
+                buf.terminated[row], buf.truncated[row] = term, trunc
                 summary = info["episode"]
                 rollout.outcomes.append(EpisodeOutcome(
                     task_id=flight.task.id, scene=flight.task.scene, replay=flight.replay,
                     success=bool(summary["success"]), termination=summary["termination"] or "timeout",
                     steps=len(flight.actions), ret=flight.ret,
                 ))
-                final_obs = policy_obs(info["final_observation"]) if tr.truncated and not tr.terminated else None
+                final_obs = policy_obs(info["final_observation"]) if trunc and not term else None
                 segments.append((flight.traj, final_obs))
                 del self._flights[slot]
                 if self._obs[slot] is not None:  # auto-reset into the slot's next task
@@ -236,46 +223,29 @@ class Collector:
                     self._flights[slot] = _Flight(task, replay)
         for slot, flight in sorted(self._flights.items()):  # the epoch cuts the running episodes
             if flight.traj:
-                flight.traj[-1].cut = True
+                buf.cut[flight.traj[-1]] = True
                 segments.append((flight.traj, policy_obs(self._obs[slot])))
                 flight.traj = []
-        self._bootstrap(segments)
-        for traj, _ in segments:
-            rollout.transitions.extend(traj)
-        if rollout.transitions:
-            rollout.advantages, rollout.returns = self._advantages(segments, gamma, lam)
+        self._bootstrap(buf, segments)
+        buf.finish([rows for rows, _ in segments], gamma, lam)
         self.policy.train(was_training)
         return rollout
 
-    def _bootstrap(self, segments: list[tuple[list[Transition], dict | None]]) -> None:
+    def _bootstrap(self, buf: RolloutBuffer, segments: list[tuple[list[int], dict | None]]) -> None:
         """next_value: V of the next step inside a segment; V(the state reached) where the time
         limit truncated the episode or the epoch cut it; 0 on termination."""
         from recoverfly.policy.decode import act
         from recoverfly.policy.inputs import build_inputs
 
-        finals = [(traj, obs) for traj, obs in segments if obs is not None]
+        finals = [(rows, obs) for rows, obs in segments if obs is not None]
         if finals:
             out = act(self.policy, build_inputs(self.policy, [obs for _, obs in finals]), greedy=True,
                       temperature=self.temperature, generator=None)
-            for (traj, _), v in zip(finals, out.values.tolist()):
-                traj[-1].next_value = float(v)
-        for traj, _ in segments:
-            for a, b in zip(traj[:-1], traj[1:]):
-                a.next_value = b.value
-
-    @staticmethod
-    def _advantages(segments, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
-        from recoverfly.rl.gae import compute_gae
-
-        advs, rets = [], []
-        for traj, _ in segments:
-            f = lambda attr, dtype=torch.float64: torch.tensor([getattr(t, attr) for t in traj], dtype=dtype)
-            cut_or_truncated = torch.tensor([t.truncated or t.cut for t in traj], dtype=torch.bool)
-            a, r = compute_gae(f("reward"), f("value"), f("next_value"), f("terminated", torch.bool),
-                               cut_or_truncated, gamma, lam)
-            advs.append(a)
-            rets.append(r)
-        return torch.cat(advs).float(), torch.cat(rets).float()
+            for (rows, _), v in zip(finals, out.values.tolist()):
+                buf.next_values[rows[-1]] = float(v)
+        for rows, _ in segments:
+            if len(rows) > 1:
+                buf.next_values[rows[:-1]] = buf.values[rows[1:]]
 
 
 def sorted_counts(values) -> dict[str, int]:
@@ -288,9 +258,9 @@ def event_counts(outcomes: list[EpisodeOutcome]) -> dict[str, int]:
     return sorted_counts(o.termination for o in outcomes)
 
 
-def step_event_counts(transitions: list[Transition]) -> dict[str, int]:
+def step_event_counts(buffer: RolloutBuffer) -> dict[str, int]:
     """Every event raised on a step of the epoch, including those that did not end the episode."""
-    return sorted_counts(t.event for t in transitions if t.event)
+    return sorted_counts(e for e in buffer.events if e)
 
 
 def mean_or_zero(values) -> float:

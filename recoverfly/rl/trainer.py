@@ -25,6 +25,7 @@ import torch
 from recoverfly.config import RecoverflyConfig
 from recoverfly.errors import MissingPrerequisite, UserError
 from recoverfly.progress import Bars
+from recoverfly.rl import log_keys as K
 from recoverfly.rl.distributed import init_distributed
 from recoverfly.io import write_json
 from recoverfly.rl.loop import LOG_FILE, STATE_FILE, TrainLoop, configure_torch, seed_everything, state_meta
@@ -90,6 +91,12 @@ def finish_meta(out: Path, meta: dict) -> None:
 class TaskSource:
     """Fresh tasks from the scene sampler, replays from the failure pool, mixed at ratio eta.
 
+    `replay.scope: scene` (the paper's reading): at each reset the sampler's next selection
+    fixes the scene; a replay slot then replays an active pool entry of that scene (the
+    selection is not played) or, with none, plays the selection fresh. So every episode,
+    replay or not, follows the curriculum's scene distribution. `pool`: a replay slot draws
+    from the whole active pool and does not consume a selection (its scene mix is the pool's).
+
     Under torchrun the scene sampler is one stream for all ranks: every rank runs the same
     sampler with the same seed (`sampler_rng`) and rank r takes selections r, r + W, r + 2W, ...
     so no two ranks play the same selection and a cycle's counts hold over the ranks together.
@@ -105,6 +112,7 @@ class TaskSource:
         self.sampler_rng = rng if sampler_rng is None else sampler_rng
         self.rank, self.world_size = rank, world_size
         self.mixer = EpisodeMixer(cfg.replay.eta if cfg.replay.enabled else 0.0)
+        self.scope = cfg.replay.scope
         self.fresh_cap = fresh_cap
         self.fresh = 0
         self.replays = 0
@@ -113,18 +121,32 @@ class TaskSource:
     def exhausted(self) -> bool:
         return self.fresh_cap is not None and self.fresh >= self.fresh_cap
 
+    def _selection(self) -> str:
+        """This rank's next selection of the shared sampler stream."""
+        dealt = [self.sampler.next(self.sampler_rng) for _ in range(self.world_size)]
+        return dealt[self.rank]
+
     def next_fresh(self):
         self.fresh += 1
-        dealt = [self.sampler.next(self.sampler_rng) for _ in range(self.world_size)]
-        return self.episodes[dealt[self.rank]], False
+        return self.episodes[self._selection()], False
+
+    def _replay(self, scene: str | None):
+        self.replays += 1
+        return self.episodes[self.pool.sample(1, self.rng, scene=scene)[0]], True
 
     def __call__(self):
         if self.exhausted:
             return None
-        if self.mixer.next(self.pool.has_active()) == "replay":
-            self.replays += 1
-            return self.episodes[self.pool.sample(1, self.rng)[0]], True
-        return self.next_fresh()
+        if self.scope == "pool":
+            if self.mixer.next(self.pool.has_active()) == "replay":
+                return self._replay(None)
+            return self.next_fresh()
+        task_id = self._selection()
+        scene = self.episodes[task_id].scene
+        if self.mixer.next(self.pool.has_active(scene)) == "replay":
+            return self._replay(scene)
+        self.fresh += 1
+        return self.episodes[task_id], False
 
     def state_dict(self) -> dict:
         return {"sampler": self.sampler.state_dict(), "mixer": self.mixer.state_dict(),
@@ -207,7 +229,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     from recoverfly.policy.checkpoint import load_policy, save_policy
     from recoverfly.policy.model import merge_lora
     from recoverfly.rl.optim import split_params
-    from recoverfly.rl.ppo import ppo_update
+    from recoverfly.rl.ppo import planned_optimizer_steps, ppo_update, rank_batches
     from recoverfly.rl.replay import FailurePool
     from recoverfly.sim.vector import VectorEnv
 
@@ -240,9 +262,10 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
         print_memory_report(policy, dist.device)
     seed = base_seed + dist.rank  # each rank collects its own rollouts
     reference = reference_fn(policy, cfg)
+    schedule_steps = cfg.ppo.rollout_epochs if cfg.ppo.lr_schedule_unit == "epoch" else planned_optimizer_steps(cfg)
     loop = TrainLoop(policy, out, split_params(policy),
                      {"policy": cfg.ppo.policy_lr, "value": cfg.ppo.value_lr}, cfg.ppo.weight_decay,
-                     cfg.ppo.grad_clip, cfg.ppo.warmup_steps, cfg.ppo.rollout_epochs, cfg.ppo.schedule_decay, dist,
+                     cfg.ppo.grad_clip, cfg.ppo.warmup_steps, schedule_steps, cfg.ppo.schedule_decay, dist,
                      tensorboard=cfg.run.tensorboard)
 
     pool = FailurePool(max_attempts=cfg.replay.max_attempts)
@@ -258,10 +281,12 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
         cfg, num_envs=num_envs, num_workers=cfg.run.num_workers, episode_source=episode_source))
     collector = Collector(policy, factory, cfg.ppo.num_envs, cfg.ppo.temperature, torch_gen)
 
-    rank_batch = max(1, cfg.ppo.global_batch // dist.world_size)
+    rank_batch, _, _ = rank_batches(cfg, dist.world_size)
     if cfg.ppo.rollout == "steps" and rank_batch % cfg.ppo.num_envs:
-        raise UserError(f"ppo.global_batch {cfg.ppo.global_batch} over {dist.world_size} ranks gives {rank_batch} "
+        raise UserError(f"ppo.rollout_batch {cfg.ppo.rollout_batch} over {dist.world_size} ranks gives {rank_batch} "
                         f"transitions per rank, not a multiple of ppo.num_envs {cfg.ppo.num_envs} (rollout=steps)")
+    if cfg.ppo.global_batch % dist.world_size:
+        raise UserError(f"ppo.global_batch {cfg.ppo.global_batch} does not split evenly over {dist.world_size} ranks")
     try:  # the envs (and their worker processes) close however the stage ends
         start_epoch = 0
         extra = loop.resume_or_start(resume, meta, f"stage-{stage} run")
@@ -284,27 +309,28 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
                 t0 = time.perf_counter()
                 rollout = collector.collect_epoch(source, rank_batch, cfg.ppo.rollout, cfg.ppo.gamma, cfg.ppo.lam)
                 t_roll = time.perf_counter() - t0
-                if min(dist.gather(len(rollout.transitions))) == 0:  # a rank had no task left to play
+                if min(dist.gather(len(rollout))) == 0:  # a rank had no task left to play
                     break
                 outcomes = [o for part in dist.gather(rollout.outcomes) for o in part]
-                step_events = _sum_counts(dist.gather(step_event_counts(rollout.transitions)))
+                step_events = _sum_counts(dist.gather(step_event_counts(rollout.buffer)))
                 update_pool(pool, outcomes)
                 _even_out(rollout, dist)
-                metrics = ppo_update(policy, rollout, cfg, loop.step, torch_gen, reference, global_batch=rank_batch)
-                lrs = loop.lrs()
-                loop.schedule_step()
+                metrics = ppo_update(policy, rollout.buffer, cfg, loop, torch_gen, reference,
+                                     world_size=dist.world_size, value_only=epoch < cfg.ppo.critic_warmup_epochs)
                 record = {
-                    "update": epoch + 1, "stage": stage, "env_steps": len(rollout.transitions) * dist.world_size,
-                    "episodes": len(outcomes), "mean_return": mean_or_zero(o.ret for o in outcomes),
-                    "success_rate": mean_or_zero(o.success for o in outcomes),
-                    "replay_success_rate": mean_or_zero(o.success for o in outcomes if o.replay),
-                    "replay_share": mean_or_zero(o.replay for o in outcomes),
-                    "events": event_counts(outcomes), "step_events": step_events, "invalid_actions": rollout.invalid_actions,
-                    "replay": pool.counts(), "scene_mix": sorted_counts(o.scene for o in outcomes),
-                    "fresh_tasks": source.fresh, "replayed_tasks": source.replays,
-                    "budget_share": (source.fresh + source.replays) * dist.world_size / max(1, len(train_eps)),
-                    "rollout_s": round(t_roll, 3), "update_s": round(time.perf_counter() - t0 - t_roll, 3),
-                    **metrics, **lrs,
+                    K.UPDATE: epoch + 1, K.STAGE: stage, K.ENV_STEPS: len(rollout) * dist.world_size,
+                    K.EPISODES: len(outcomes), K.MEAN_RETURN: mean_or_zero(o.ret for o in outcomes),
+                    K.SUCCESS_RATE: mean_or_zero(o.success for o in outcomes),
+                    K.REPLAY_SUCCESS_RATE: mean_or_zero(o.success for o in outcomes if o.replay),
+                    K.REPLAY_SHARE: mean_or_zero(o.replay for o in outcomes),
+                    K.EVENTS: event_counts(outcomes), K.STEP_EVENTS: step_events,
+                    K.INVALID_ACTIONS: rollout.invalid_actions,
+                    **{K.POOL_STATES[state]: n for state, n in pool.counts().items()},
+                    K.SCENE_MIX: sorted_counts(o.scene for o in outcomes),
+                    K.FRESH_TASKS: source.fresh, K.REPLAYED_TASKS: source.replays,
+                    K.BUDGET_SHARE: (source.fresh + source.replays) * dist.world_size / max(1, len(train_eps)),
+                    K.ROLLOUT_S: round(t_roll, 3), K.UPDATE_S: round(time.perf_counter() - t0 - t_roll, 3),
+                    **metrics,
                 }
                 loop.log(record)
                 ranks = dist.gather({"source": source.state_dict(), "torch_gen": torch_gen.get_state(),
@@ -313,8 +339,8 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
                     save_policy(policy, out / CHECKPOINT_DIR, extra={"stage": stage, "epoch": epoch + 1,
                                                                      "init": str(start)})
                 loop.save_state({"epoch": epoch + 1, "meta": meta, "pool": pool.to_json(), "ranks": ranks})
-                bars.advance(bar, info=f"SR {100 * record['success_rate']:.0f}%  return {record['mean_return']:+.2f}  "
-                                       f"kl_ref {record['kl_ref']:.4f}  pool {record['replay']}")
+                bars.advance(bar, info=f"SR {100 * record[K.SUCCESS_RATE]:.0f}%  return {record[K.MEAN_RETURN]:+.2f}  "
+                                       f"kl_ref {record[K.KL_REF]:.4f}  pool {pool.counts()}")
                 if stop_after is not None and epoch + 1 >= stop_after and epoch + 1 < cfg.ppo.rollout_epochs:
                     return out
                 if all(dist.gather(source.exhausted)):  # the fresh-task budget of this stage is used
@@ -379,9 +405,7 @@ def _even_out(rollout, dist) -> None:
     """Under torchrun every rank must take the same number of optimiser steps."""
     if not dist.enabled:
         return
-    n = min(dist.gather(len(rollout.transitions)))
-    rollout.transitions = rollout.transitions[:n]
-    rollout.advantages, rollout.returns = rollout.advantages[:n], rollout.returns[:n]
+    rollout.buffer.truncate(min(dist.gather(len(rollout))))
 
 
 def _sum_counts(parts: list[dict[str, int]]) -> dict[str, int]:

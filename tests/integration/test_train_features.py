@@ -16,6 +16,7 @@ import torch
 from typer.testing import CliRunner
 
 from recoverfly.cli import app
+from recoverfly.rl import log_keys as K
 from recoverfly.rl.loop import TrainingDiverged
 from recoverfly.rl.trainer import train_stage
 from test_trainer import cfg_with, log_lines, strip_timing
@@ -61,7 +62,7 @@ def test_stage_aliases_equal_train_stage_and_follow_the_run_dir(tiny_run, tmp_pa
     assert meta2["init"] == str((alias / "stage1" / "policy").resolve())  # stage 2 read RUN/stage1
     for stage in ("stage1", "stage2"):
         a, b = alias / stage, runs["train"] / stage
-        assert [r["stage"] for r in log_lines(a)] == [int(stage[-1])]
+        assert [r[K.STAGE] for r in log_lines(a)] == [int(stage[-1])]
         assert strip_timing(log_lines(a)) == strip_timing(log_lines(b))
         assert (a / "replay_pool.json").read_bytes() == (b / "replay_pool.json").read_bytes()
         wa, wb = weights(a / "policy"), weights(b / "policy")
@@ -139,9 +140,9 @@ def test_cold_start_seeds_the_pool_outside_the_fresh_task_budget(watched_stage1)
     fresh = 0
     for rec, call in zip(lines, calls[1:]):
         fresh += sum(not o.replay for o in call["outcomes"])
-        assert rec["fresh_tasks"] == fresh
-        assert rec["replayed_tasks"] == sum(o.replay for c in calls[1:rec["update"] + 1] for o in c["outcomes"])
-        assert rec["budget_share"] == pytest.approx((rec["fresh_tasks"] + rec["replayed_tasks"]) /
+        assert rec[K.FRESH_TASKS] == fresh
+        assert rec[K.REPLAYED_TASKS] == sum(o.replay for c in calls[1:rec[K.UPDATE] + 1] for o in c["outcomes"])
+        assert rec[K.BUDGET_SHARE] == pytest.approx((rec[K.FRESH_TASKS] + rec[K.REPLAYED_TASKS]) /
                                                     sum(1 for _ in (cfg.data_dir / "train.jsonl").open()))
     # the final pool still holds every seeded task (entries are never removed, only change state)
     final = {e["task_id"]: e for e in json.loads((out / "replay_pool.json").read_text())["entries"]}
@@ -157,18 +158,18 @@ def test_every_log_record_has_the_health_metrics(watched_stage1):
         missing = HEALTH_KEYS - set(rec)
         assert not missing, missing
         assert all(isinstance(rec[k], float) and math.isfinite(rec[k]) for k in HEALTH_KEYS)
-        assert rec["approx_kl"] >= -1e-6 and 0.0 <= rec["clip_frac"] <= 1.0  # k3 >= 0
-        assert rec["ratio_min"] <= 1 + 1e-5 and rec["ratio_max"] >= 1 - 1e-5  # each update starts at ratio 1
-        assert rec["entropy"] > 0 and rec["value_loss"] >= 0 and rec["grad_norm"] > 0
-        assert 0 < rec["lr_policy"] <= cfg.ppo.policy_lr and 0 < rec["lr_value"] <= cfg.ppo.value_lr
+        assert rec[K.APPROX_KL] >= -1e-6 and 0.0 <= rec[K.CLIP_FRAC] <= 1.0  # k3 >= 0
+        assert rec[K.RATIO_MIN] <= 1 + 1e-5 and rec[K.RATIO_MAX] >= 1 - 1e-5  # each update starts at ratio 1
+        assert rec[K.ENTROPY] > 0 and rec[K.VALUE_LOSS] >= 0 and rec[K.GRAD_NORM] > 0
+        assert 0 < rec[K.LR_POLICY] <= cfg.ppo.policy_lr and 0 < rec[K.LR_VALUE] <= cfg.ppo.value_lr
         # returns, success rate, events, pool states and scene mix are those of this epoch's episodes
-        assert rec["episodes"] == len(outcomes) > 0
-        assert rec["mean_return"] == pytest.approx(sum(o.ret for o in outcomes) / len(outcomes))
-        assert rec["success_rate"] == pytest.approx(sum(o.success for o in outcomes) / len(outcomes))
-        assert rec["events"] == dict(Counter(o.termination for o in outcomes))
-        assert rec["scene_mix"] == dict(Counter(o.scene for o in outcomes))
+        assert rec[K.EPISODES] == len(outcomes) > 0
+        assert rec[K.MEAN_RETURN] == pytest.approx(sum(o.ret for o in outcomes) / len(outcomes))
+        assert rec[K.SUCCESS_RATE] == pytest.approx(sum(o.success for o in outcomes) / len(outcomes))
+        assert rec[K.EVENTS] == dict(Counter(o.termination for o in outcomes))
+        assert rec[K.SCENE_MIX] == dict(Counter(o.scene for o in outcomes))
         states = [e["state"] for e in call["pool"]["entries"]]  # the pool after this epoch's update
-        assert rec["replay"] == {s: states.count(s) for s in ("active", "solved", "dropped")}
+        assert K.pool_counts(rec) == {s: states.count(s) for s in ("active", "solved", "dropped")}
 
 
 # -- d. ppo.finetune=full --------------------------------------------------------------
@@ -181,12 +182,12 @@ def test_full_finetune_trains_every_weight_against_a_frozen_copy(tiny_run, tmp_p
     still = train_stage(cfg_with(tiny_run, "ppo.finetune=full", "ppo.policy_lr=0", "ppo.value_lr=0",
                                  "ppo.rollout_epochs=1"), 1, out=tmp_path / "lr0", progress=False)
     (rec,) = log_lines(still)
-    assert abs(rec["kl_ref"]) < 1e-7 and abs(rec["ratio_min"] - 1) < 1e-5 and abs(rec["ratio_max"] - 1) < 1e-5
+    assert abs(rec[K.KL_REF]) < 1e-7 and abs(rec[K.RATIO_MIN] - 1) < 1e-5 and abs(rec[K.RATIO_MAX] - 1) < 1e-5
     cfg = cfg_with(tiny_run, "ppo.finetune=full", "ppo.policy_lr=0.01", "ppo.warmup_steps=0")
     out = train_stage(cfg, 1, out=tmp_path / "full", progress=False)
     lines = log_lines(out)
     # the reference stays the initial policy while the policy moves (a live reference would give 0)
-    assert lines[-1]["kl_ref"] > 1e-4
+    assert lines[-1][K.KL_REF] > 1e-4
     trained = weights(out / "policy")
     assert trained.keys() == init.keys()
     unchanged = [k for k in init if torch.equal(init[k], trained[k])]

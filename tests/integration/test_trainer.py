@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -13,10 +14,11 @@ import torch
 
 from recoverfly.config import load_config
 from recoverfly.errors import UserError
+from recoverfly.rl import log_keys as K
 from recoverfly.rl.ppo import update_passes
 from recoverfly.rl.trainer import train_stage
 
-TIMING_KEYS = {"rollout_s", "update_s"}
+TIMING_KEYS = set(K.TIMING)
 
 
 def log_lines(stage_dir: Path) -> list[dict]:
@@ -34,28 +36,31 @@ def cfg_with(tiny_run, *extra):
 
 
 def test_lr_zero_keeps_ratio_one_and_kl_zero_every_epoch(tiny_run, tmp_path):
-    cfg = cfg_with(tiny_run, "ppo.policy_lr=0", "ppo.value_lr=0")
+    cfg = cfg_with(tiny_run, "ppo.policy_lr=0", "ppo.value_lr=0", "ppo.global_batch=5", "ppo.micro_batch=2",
+                   "ppo.lr_schedule_unit=optimizer_step")
     out = train_stage(cfg, 1, out=tmp_path / "s1", progress=False)
     lines = log_lines(out)
     assert len(lines) == cfg.ppo.rollout_epochs
     for rec in lines:
-        assert abs(rec["ratio_min"] - 1) < 1e-5 and abs(rec["ratio_max"] - 1) < 1e-5
-        assert rec["clip_frac"] == 0.0
-        assert abs(rec["approx_kl"]) < 1e-7
-        assert abs(rec["kl_ref"]) < 1e-7  # zero-init LoRA: adapter-disabled == initial policy
-        assert rec["env_steps"] >= cfg.ppo.global_batch
-        assert rec["passes"] == cfg.ppo.update_epochs  # full epochs: no budget cap in this run
+        assert abs(rec[K.RATIO_MIN] - 1) < 1e-5 and abs(rec[K.RATIO_MAX] - 1) < 1e-5
+        assert rec[K.CLIP_FRAC] == 0.0
+        assert abs(rec[K.APPROX_KL]) < 1e-7
+        assert abs(rec[K.KL_REF]) < 1e-7  # zero-init LoRA: adapter-disabled == initial policy
+        assert rec[K.ENV_STEPS] >= cfg.ppo.rollout_batch
+        assert rec[K.PASSES] == cfg.ppo.update_epochs  # full epochs: no budget cap in this run
+        # one optimizer step per global batch (the last one short), per pass
+        assert rec[K.OPTIMIZER_STEPS] == math.ceil(rec[K.TRANSITIONS] / 5) * rec[K.PASSES]
     assert (out / "policy").is_dir() and (out / "replay_pool.json").is_file()
 
 
 def test_stage2_reference_is_the_final_stage1_policy(tiny_run, tmp_path):
     cfg = cfg_with(tiny_run, "ppo.policy_lr=0.05", "ppo.warmup_steps=0")
     s1 = train_stage(cfg, 1, out=tmp_path / "s1", progress=False)
-    assert max(r["kl_ref"] for r in log_lines(s1)) > 1e-6  # stage 1 moved away from the init
+    assert max(r[K.KL_REF] for r in log_lines(s1)) > 1e-6  # stage 1 moved away from the init
     cfg0 = cfg_with(tiny_run, "ppo.policy_lr=0", "ppo.value_lr=0", "ppo.rollout_epochs=1")
     s2 = train_stage(cfg0, 2, init=s1, out=tmp_path / "s2", progress=False)
     (rec,) = log_lines(s2)
-    assert abs(rec["kl_ref"]) < 1e-7  # the stage-2 reference is the merged stage-1 policy
+    assert abs(rec[K.KL_REF]) < 1e-7  # the stage-2 reference is the merged stage-1 policy
     pool = json.loads((s2 / "replay_pool.json").read_text())
     carried = json.loads((s1 / "replay_pool.json").read_text())
     assert {e["task_id"] for e in carried["entries"]} <= {e["task_id"] for e in pool["entries"]}
@@ -104,7 +109,7 @@ def test_torchrun_two_processes(tiny_run, tmp_path, unit):
     overrides, _ = tiny_run
     extra = ["ppo.rollout_epochs=1", "run.threads=1"]
     if unit == "steps":  # 2 env slots per rank, 2 steps each
-        extra += ["ppo.rollout=steps", "ppo.global_batch=8", "ppo.minibatch=4", "ppo.rollout_epochs=2"]
+        extra += ["ppo.rollout=steps", "ppo.rollout_batch=8", "ppo.global_batch=4", "ppo.micro_batch=2", "ppo.rollout_epochs=2"]
     sets = [a for o in [*overrides, *extra] for a in ("--set", o)]
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
            "-m", "recoverfly.cli", "train", "--stage", "1", "-c", "tiny", *sets, "--out", str(tmp_path / "ddp")]
@@ -113,10 +118,10 @@ def test_torchrun_two_processes(tiny_run, tmp_path, unit):
     assert proc.returncode == 0, proc.stderr[-3000:]
     lines = log_lines(tmp_path / "ddp")
     if unit == "steps":
-        assert [r["env_steps"] for r in lines] == [8, 8]  # global_batch over both ranks
+        assert [r[K.ENV_STEPS] for r in lines] == [8, 8]  # rollout_batch over both ranks
     else:
         (rec,) = lines
-        assert rec["episodes"] >= 2 * 2  # both ranks' episodes were gathered
+        assert rec[K.EPISODES] >= 2 * 2  # both ranks' episodes were gathered
     assert (tmp_path / "ddp" / "policy").is_dir()
 
 
@@ -126,11 +131,26 @@ def test_fresh_task_budget_ends_the_stage_early(tiny_run, tmp_path):
     lines = log_lines(out)
     n_train = sum(1 for _ in (cfg.data_dir / "train.jsonl").open())
     cap = max(1, round(n_train * 0.05) // 2)
-    assert lines[-1]["fresh_tasks"] == cap and len(lines) < 5
-    assert lines[-1]["transitions"] < cfg.ppo.global_batch  # the cap cut the last epoch short
+    assert lines[-1][K.FRESH_TASKS] == cap and len(lines) < 5
+    assert lines[-1][K.TRANSITIONS] < cfg.ppo.rollout_batch  # the cap cut the last epoch short
     for rec in lines:  # ... and that epoch takes proportionally fewer passes
-        assert rec["passes"] == update_passes(cfg.ppo.update_epochs, rec["transitions"], cfg.ppo.global_batch)
+        assert rec[K.PASSES] == update_passes(cfg.ppo.update_epochs, rec[K.TRANSITIONS], cfg.ppo.rollout_batch)
+        assert rec[K.OPTIMIZER_STEPS] == math.ceil(rec[K.TRANSITIONS] / cfg.ppo.global_batch) * rec[K.PASSES]
     assert (out / "policy").is_dir()
+
+
+def test_critic_warmup_epochs_leave_the_policy_at_its_start(tiny_run, tmp_path):
+    """ppo.critic_warmup_epochs=1: the first epoch trains the value head only, so the LoRA
+    adapter is still zero (the policy is its reference); the next epoch updates the policy."""
+    cfg = cfg_with(tiny_run, "ppo.critic_warmup_epochs=1", "ppo.policy_lr=0.05", "ppo.warmup_steps=0")
+    out = train_stage(cfg, 1, out=tmp_path / "s1", progress=False, stop_after=1)
+    weights = torch.load(out / "train_state.pt", weights_only=False)["weights"]
+    lora_b = [w for n, w in weights.items() if "lora_B" in n]
+    assert lora_b and all(not w.any() for w in lora_b)
+    train_stage(cfg, 1, out=out, progress=False, resume=True)
+    first, second = log_lines(out)
+    assert first[K.VALUE_ONLY] is True and first[K.KL_REF] == 0.0 and first[K.VALUE_LOSS] > 0
+    assert second[K.VALUE_ONLY] is False and second[K.KL_REF] > 0
 
 
 def test_fingerprint_chains_upstream_changes(tmp_path):

@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 import torch
 
+from recoverfly.rl import log_keys as K
 from recoverfly.rl.trainer import train_stage
 from test_trainer import _weights, cfg_with, log_lines, strip_timing
 
-STEPS = ["ppo.rollout=steps", "ppo.num_envs=2", "ppo.global_batch=8", "ppo.minibatch=4", "ppo.fresh_fraction=null"]
+STEPS = ["ppo.rollout=steps", "ppo.num_envs=2", "ppo.rollout_batch=8", "ppo.global_batch=4", "ppo.micro_batch=4",
+         "ppo.fresh_fraction=null"]
 
 
 def _assert_same_run(a: Path, b: Path) -> None:
@@ -42,23 +44,25 @@ def test_collector_cuts_epochs_exactly_and_episodes_run_on(tiny_run):
     draw = lambda: (next(tasks), False)
     try:
         first = collector.collect_epoch(draw, 8, "steps", 0.995, 0.97)
-        assert len(first.transitions) == 8 and first.advantages.shape == (8,)
-        cut = [t for t in first.transitions if t.cut]
+        buf = first.buffer
+        assert len(first) == 8 and buf.advantages.shape == (8,)
+        cut = [i for i in range(len(buf)) if buf.cut[i]]
         # one cut per running episode that took a step (a slot may have just reset into its next)
         running = {s: f for s, f in collector.state_dict()["flights"].items() if f["actions"]}
         assert len(cut) == len(running) > 0
-        for t in first.transitions:
-            assert t.task_id and not (t.cut and (t.terminated or t.truncated))
+        for i in range(len(buf)):
+            assert buf.task_ids[i] and not (buf.cut[i] and (buf.terminated[i] or buf.truncated[i]))
         obs_next = [collector._obs[s] for s in sorted(running)]
         from recoverfly.rl.rollout import policy_obs
 
         values = act(policy, build_inputs(policy, [policy_obs(o) for o in obs_next]), greedy=True).values
-        assert [t.next_value for t in cut] == pytest.approx(values.tolist(), abs=1e-6)
+        assert buf.next_values[cut].tolist() == pytest.approx(values.tolist(), abs=1e-6)
         second = collector.collect_epoch(draw, 8, "steps", 0.995, 0.97)
-        assert len(second.transitions) == 8
-        for slot, cut_tr in zip(sorted(running), cut):  # the episode went on from the state reached
-            cont = next(t for t in second.transitions if t.task_id == running[slot]["task_id"])
-            np.testing.assert_array_equal(cont.obs["front_rgb"], policy_obs(obs_next[sorted(running).index(slot)])["front_rgb"])
+        assert len(second) == 8
+        for slot in sorted(running):  # the episode went on from the state reached
+            cont = second.buffer.task_ids.index(running[slot]["task_id"])
+            np.testing.assert_array_equal(second.buffer.obs(cont)["front_rgb"],
+                                          policy_obs(obs_next[sorted(running).index(slot)])["front_rgb"])
         outcomes = first.outcomes + second.outcomes
         assert all(o.steps >= 1 for o in outcomes)
     finally:
@@ -69,7 +73,7 @@ def test_steps_resume_mid_episode_equals_uninterrupted_run(tiny_run, tmp_path):
     cfg = cfg_with(tiny_run, *STEPS, "ppo.rollout_epochs=3", "ppo.policy_lr=0.01", "run.num_workers=1")
     full = train_stage(cfg, 1, out=tmp_path / "full", progress=False)
     lines = log_lines(full)
-    assert [r["env_steps"] for r in lines] == [8, 8, 8]  # exactly global_batch per epoch
+    assert [r[K.ENV_STEPS] for r in lines] == [8, 8, 8]  # exactly rollout_batch per epoch
     cut = train_stage(cfg, 1, out=tmp_path / "cut", progress=False, stop_after=1)
     state = torch.load(cut / "train_state.pt", weights_only=False)
     running = state["extra"]["ranks"][0]["collector"]
@@ -132,7 +136,8 @@ def test_time_limit_as_truncation_bootstraps_from_the_final_observation(tiny_run
         rollout = collector.collect(lambda: next((t, False) for t in tasks), 1, 0.995, 0.97)
     finally:
         collector.close()
-    timed_out = [t for t in rollout.transitions if t.truncated]
-    assert timed_out and all(not t.terminated for t in timed_out)
-    values = act(policy, build_inputs(policy, [finals[t.task_id] for t in timed_out]), greedy=True).values
-    assert [t.next_value for t in timed_out] == pytest.approx(values.tolist(), abs=1e-6)
+    buf = rollout.buffer
+    timed_out = [i for i in range(len(buf)) if buf.truncated[i]]
+    assert timed_out and not buf.terminated[timed_out].any()
+    values = act(policy, build_inputs(policy, [finals[buf.task_ids[i]] for i in timed_out]), greedy=True).values
+    assert buf.next_values[timed_out].tolist() == pytest.approx(values.tolist(), abs=1e-6)
