@@ -3,6 +3,7 @@
 import json
 
 from recoverfly.eval.metrics import aggregate
+from recoverfly.rl import log_keys as K
 
 SPLIT_FILES = ("test-seen", "test-unseen-map", "test-unseen-object")
 
@@ -34,7 +35,7 @@ def write_stage(run_dir, stage, returns, events, pool=None):
     d = run_dir / stage
     d.mkdir(parents=True, exist_ok=True)
     (d / "log.jsonl").write_text("".join(
-        json.dumps({"update": i, "stage": int(stage[-1]), "mean_return": r, "events": events}) + "\n"
+        json.dumps({K.UPDATE: i, K.STAGE: int(stage[-1]), K.MEAN_RETURN: r, K.EVENTS: events}) + "\n"
         for i, r in enumerate(returns)))
     if pool is not None:
         (d / "replay_pool.json").write_text(json.dumps({"entries": pool}))

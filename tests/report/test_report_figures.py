@@ -5,12 +5,13 @@ import json
 import pytest
 
 from recoverfly.report import figures
+from recoverfly.rl import log_keys as K
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
-LOG1 = [{"update": 1, "mean_return": 0.5, "events": {"collision": 3, "success": 5, "away": 1, "invalid": 7}},
-        {"update": 0, "mean_return": 0.1, "events": {"timeout": 2}}]
-LOG2 = [{"update": 0, "mean_return": 1.5, "events": {"collision": 1, "stuck": 2, "early_stop": 1}}]
+LOG1 = [{K.UPDATE: 1, K.MEAN_RETURN: 0.5, K.EVENTS: {"collision": 3, "success": 5, "away": 1, "invalid": 7}},
+        {K.UPDATE: 0, K.MEAN_RETURN: 0.1, K.EVENTS: {"timeout": 2}}]
+LOG2 = [{K.UPDATE: 0, K.MEAN_RETURN: 1.5, K.EVENTS: {"collision": 1, "stuck": 2, "early_stop": 1}}]
 POOL = {"entries": [{"task_id": "a", "scene": "s", "failure": "collision", "state": "active", "attempts": 1},
                     {"task_id": "b", "scene": "s", "failure": "away", "state": "solved", "attempts": 1},
                     {"task_id": "c", "scene": "s", "failure": "stuck", "state": "solved", "attempts": 2},

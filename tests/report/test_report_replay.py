@@ -7,6 +7,7 @@ import pytest
 
 from recoverfly.report import build, figures
 from recoverfly.report.build import report
+from recoverfly.rl import log_keys as K
 from report_runs import episodes, make_ablation_study, write_eval, write_stage
 
 
@@ -76,11 +77,17 @@ def test_study_default_pair_unchanged(tmp_path):
 # -- Figure 6: the cold start ---------------------------------------------------------------
 # Update 1: 10 episodes, 2 of them replays (1 solved, 1 failed); 4 failure events, so 3 fresh
 # failures; the pool holds 8 entries after it, so the first 5 entries were seeded.
-UPDATE1 = {"update": 1, "episodes": 10, "replay_share": 0.2, "replay_success_rate": 0.5,
+UPDATE1 = {K.UPDATE: 1, K.EPISODES: 10, K.REPLAY_SHARE: 0.2, K.REPLAY_SUCCESS_RATE: 0.5,
+           K.EVENTS: {"collision": 3, "stuck": 1, "success": 6}, K.INVALID_ACTIONS: 0,
+           K.POOL_ACTIVE: 7, K.POOL_SOLVED: 1, K.POOL_DROPPED: 0, K.MEAN_RETURN: 0.0}
+UPDATE2 = {**UPDATE1, K.UPDATE: 2, K.EVENTS: {"collision": 2, "success": 8}, K.POOL_ACTIVE: 8, K.POOL_SOLVED: 2}
+# the same two records as logs wrote them before the namespaced keys
+LEGACY = [{"update": 1, "episodes": 10, "replay_share": 0.2, "replay_success_rate": 0.5,
            "events": {"collision": 3, "stuck": 1, "success": 6}, "invalid_actions": 0,
-           "replay": {"active": 7, "solved": 1, "dropped": 0}, "mean_return": 0.0}
-UPDATE2 = {**UPDATE1, "update": 2, "events": {"collision": 2, "success": 8},
-           "replay": {"active": 8, "solved": 2, "dropped": 0}}
+           "replay": {"active": 7, "solved": 1, "dropped": 0}, "mean_return": 0.0},
+          {"update": 2, "episodes": 10, "replay_share": 0.2, "replay_success_rate": 0.5,
+           "events": {"collision": 2, "success": 8}, "invalid_actions": 0,
+           "replay": {"active": 8, "solved": 2, "dropped": 0}, "mean_return": 0.0}]
 POOL = {"entries": [{"task_id": f"t{i}", "scene": "s0", "failure": f, "state": "active", "attempts": 0}
                     for i, f in enumerate(["collision", "timeout", "collision", "away", "collision",
                                            "collision", "stuck", "collision", "collision", "collision"])]}
@@ -88,15 +95,20 @@ POOL = {"entries": [{"task_id": f"t{i}", "scene": "s0", "failure": f, "state": "
 
 def test_cold_start_failures_from_first_update_and_pool():
     assert figures.cold_start_failures([UPDATE2, UPDATE1], POOL) == {"collision": 3, "timeout": 1, "away": 1}
-    no_replay = {**UPDATE1, "replay_share": 0.0, "replay": {"active": 0, "solved": 0, "dropped": 0}}
+    no_replay = {**UPDATE1, K.REPLAY_SHARE: 0.0, K.POOL_ACTIVE: 0, K.POOL_SOLVED: 0}
     assert figures.cold_start_failures([no_replay], {"entries": []}) == {}
-    assert figures.cold_start_failures([{"update": 1, "events": {}}], POOL) is None
+    assert figures.cold_start_failures([{K.UPDATE: 1, K.EVENTS: {}}], POOL) is None
 
 
-def test_replay_figures_add_the_cold_start(tmp_path, monkeypatch):
+def test_logs_written_before_the_namespaced_keys_read_the_same():
+    assert [K.upgrade(r) for r in LEGACY] == [UPDATE1, UPDATE2]
+
+
+@pytest.mark.parametrize("records", [[UPDATE1, UPDATE2], LEGACY], ids=["namespaced", "legacy"])
+def test_replay_figures_add_the_cold_start(tmp_path, monkeypatch, records):
     run = tmp_path / "run"
     (run / "stage1").mkdir(parents=True)
-    (run / "stage1" / "log.jsonl").write_text(json.dumps(UPDATE1) + "\n" + json.dumps(UPDATE2) + "\n")
+    (run / "stage1" / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     (run / "stage1" / "replay_pool.json").write_text(json.dumps(POOL))
     seen = {}
     real = figures.failure_events_figure
