@@ -52,7 +52,7 @@ class RolloutBuffer:
         self._allocated = True
 
     def _grow(self) -> None:
-        self.capacity *= 2
+        self.capacity = max(1, 2 * self.capacity)
         for name in _FIELDS:
             old = getattr(self, name)
             new = torch.zeros((self.capacity, *old.shape[1:]), dtype=old.dtype)

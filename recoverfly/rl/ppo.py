@@ -15,6 +15,7 @@ ratio is exactly 1 before the first step. Health metrics are means over all micr
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from typing import Callable
 
@@ -50,7 +51,7 @@ def planned_optimizer_steps(cfg: RecoverflyConfig) -> int:
     `optimizer_step` unit (episodes unit: each epoch counted at `rollout_batch` transitions;
     steps past the plan keep the final factor)."""
     p = cfg.ppo
-    return p.rollout_epochs * p.update_epochs * -(-p.rollout_batch // p.global_batch)
+    return p.rollout_epochs * p.update_epochs * math.ceil(p.rollout_batch / p.global_batch)
 
 
 def ppo_update(

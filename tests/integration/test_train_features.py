@@ -21,8 +21,8 @@ from recoverfly.rl.loop import TrainingDiverged
 from recoverfly.rl.trainer import train_stage
 from test_trainer import cfg_with, log_lines, strip_timing
 
-HEALTH_KEYS = {"approx_kl", "clip_frac", "ratio_min", "ratio_max", "kl_ref", "entropy", "explained_variance",
-               "value_loss", "grad_norm", "lr_policy", "lr_value"}
+HEALTH_KEYS = {K.APPROX_KL, K.CLIP_FRAC, K.RATIO_MIN, K.RATIO_MAX, K.KL_REF, K.ENTROPY, K.EXPLAINED_VARIANCE,
+               K.VALUE_LOSS, K.GRAD_NORM, K.LR_POLICY, K.LR_VALUE}
 runner = CliRunner()
 
 

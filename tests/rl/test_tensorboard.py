@@ -84,6 +84,7 @@ def test_run_restarted_afresh_hides_the_old_runs_scalars(tmp_path):
 
 def test_train_stage_writes_the_log_jsonl_scalars(tiny_run, tmp_path):
     from recoverfly.config import load_config
+    from recoverfly.rl import log_keys as K
     from recoverfly.rl.trainer import train_stage
 
     overrides, _ = tiny_run
@@ -92,9 +93,9 @@ def test_train_stage_writes_the_log_jsonl_scalars(tiny_run, tmp_path):
     lines = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert len(lines) == cfg.ppo.rollout_epochs >= 2
     got = scalars(out)
-    for key in ("kl_ref", "approx_kl", "success_rate", "mean_return", "fresh_tasks", "lr_policy"):
+    for key in (K.KL_REF, K.APPROX_KL, K.SUCCESS_RATE, K.MEAN_RETURN, K.FRESH_TASKS, K.LR_POLICY, K.POOL_ACTIVE):
         assert got[key] == [(i, pytest.approx(rec[key], rel=1e-6, abs=1e-12)) for i, rec in enumerate(lines, 1)], key
-    for key in ("events", "replay", "scene_mix"):
+    for key in (K.EVENTS, K.SCENE_MIX):
         for i, rec in enumerate(lines, 1):
             assert rec[key], key  # non-empty on this run, so the nested tags are really checked
             for sub, value in rec[key].items():
