@@ -35,6 +35,12 @@ class PPOConfig(Section):
         "optimizer_step", description="what one LR-schedule step is: an optimizer step (RLinf, paper) or a "
                                       "rollout epoch (the published tiny/default results)")
     update_epochs: int = Field(1, ge=1, description="passes over each rollout epoch's data (RLinf update_epoch)")
+    reference_pass: Literal["rollout", "micro_batch"] = Field(
+        "rollout", description="the frozen reference's distributions: computed once per rollout epoch, or again "
+        "for every micro-batch of every pass (tiny/default: the published results; other batches round differently)")
+    visual_cache: bool = Field(
+        True, description="the update reuses the rollout's visual tokens while the vision encoder is frozen "
+        "(LoRA); bit-identical to encoding the images again")
     critic_warmup_epochs: int = Field(0, ge=0, description="first rollout epochs of a stage that train the value "
                                                           "head only (the policy is not updated); 0: none")
     num_envs: int = Field(8, ge=1)

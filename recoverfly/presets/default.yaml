@@ -34,6 +34,8 @@ ppo:
   micro_batch: 32
   lr_schedule_unit: epoch
   update_epochs: 4
+  reference_pass: micro_batch  # the published results: the reference recomputed per micro-batch (the code default
+                               # and `paper`: once per rollout epoch, 1/passes of the reference's cost)
   num_envs: 16
   policy_lr: 2.0e-3    # chosen among 3e-4 / 1e-3 / 2e-3 (see README): smaller moves too little in 8 updates
   value_lr: 1.0e-3

@@ -24,6 +24,7 @@ _FIELDS = {
     "tokens": torch.long, "mask": torch.bool, "logprobs": torch.float32,  # [K]
     "values": torch.float64, "rewards": torch.float64, "next_values": torch.float64,
     "terminated": torch.bool, "truncated": torch.bool, "cut": torch.bool, "invalid": torch.bool,
+    "visual_tokens": torch.float32,  # [V, hidden] while the vision encoder is frozen, else one 0 per row
 }
 
 
@@ -38,6 +39,7 @@ class RolloutBuffer:
         self.returns: torch.Tensor | None = None
         self._prompt_ids: tuple[torch.Tensor, torch.Tensor, int] | None = None
         self._allocated = False
+        self._has_visual = False
 
     def __len__(self) -> int:
         return self.size
@@ -60,12 +62,18 @@ class RolloutBuffer:
             setattr(self, name, new)
 
     def add(self, obs: dict, tokens: torch.Tensor, mask: torch.Tensor, logprobs: torch.Tensor, value: float,
-            task_id: str, invalid: bool) -> int:
-        """Append one policy step (reward, flags and bootstrap filled in later); returns its row."""
+            task_id: str, invalid: bool, visual: torch.Tensor | None = None) -> int:
+        """Append one policy step (reward, flags and bootstrap filled in later); returns its row.
+        `visual`: the step's visual tokens (`ActOutput.visual`), given for every row or none."""
         row = {"front_rgb": np.asarray(obs["front_rgb"]), "down_rgb": np.asarray(obs["down_rgb"]),
                "tokens": tokens, "mask": mask, "logprobs": logprobs}
+        if visual is not None:
+            row["visual_tokens"] = visual
         if not self._allocated:
             self._allocate(row)
+            self._has_visual = visual is not None
+        elif (visual is not None) != self._has_visual:
+            raise ValueError("RolloutBuffer.add: visual tokens must be given for every row or for none")
         elif self.size == self.capacity:
             self._grow()
         i = self.size
@@ -78,6 +86,11 @@ class RolloutBuffer:
         self.events.append(None)
         self.size += 1
         return i
+
+    @property
+    def visual(self) -> torch.Tensor | None:
+        """The rows' visual tokens [size, V, hidden], or None when the rollout kept none."""
+        return self.visual_tokens[: self.size] if self._has_visual else None
 
     def obs(self, row: int) -> dict:
         """The policy observation of a row (a view into the arrays)."""

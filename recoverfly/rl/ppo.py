@@ -11,6 +11,12 @@ the published tiny/default results).
 Log-probs, values and the reference distributions are recomputed with the policy's one
 teacher-forced function (`evaluate_actions`), the same numerics as the behaviour pass, so the
 ratio is exactly 1 before the first step. Health metrics are means over all micro-batches.
+
+Work done once per rollout instead of per micro-batch: the frozen reference's distributions
+(`ppo.reference_pass: rollout`; they cannot change during the update, but rows batched with
+other rows round differently, so tiny/default keep `micro_batch`), and, while the vision
+encoder is frozen, the visual tokens, taken from the rollout (`ppo.visual_cache`,
+bit-identical: the encoder's per-sample results do not depend on the batch).
 """
 
 from __future__ import annotations
@@ -88,6 +94,17 @@ def ppo_update(
     if p.normalize_advantages and n > 1:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     frozen = split_params(policy)["policy"] if value_only else ()
+    cached_visual = buffer.visual if p.visual_cache and policy.vision_frozen else None
+
+    def visual(idx_cpu):
+        return None if cached_visual is None else cached_visual[idx_cpu].to(dev)
+
+    ref_all = None
+    if reference is not None and not value_only and p.reference_pass == "rollout":
+        with torch.no_grad():
+            ref_all = torch.cat([reference(buffer.policy_inputs(policy, rows), tokens[rows.to(dev)], masks[rows.to(dev)],
+                                           visual=visual(rows))
+                                 for rows in torch.arange(n).split(micro_batch)]) if n else None
     sums: dict[str, float] = defaultdict(float)
     micro_count = steps = 0
     lrs = loop.lrs()  # the learning rates of the update's first optimizer step
@@ -98,12 +115,16 @@ def ppo_update(
         for idx_cpu in micro_batches:
             idx = idx_cpu.to(dev)
             inputs = buffer.policy_inputs(policy, idx_cpu)
-            out = evaluate_actions(policy, inputs, tokens[idx], masks[idx], temperature=p.temperature)
+            vis = visual(idx_cpu)
+            out = evaluate_actions(policy, inputs, tokens[idx], masks[idx], temperature=p.temperature, visual=vis)
             policy_loss, stats = ppo_policy_loss(p.level, out.logprobs, old_logp[idx], advantages[idx], masks[idx], p.clip)
             value_loss = clipped_value_loss(out.values, old_values[idx], returns[idx], p.value_clip)
             if reference is not None and not value_only:
-                with torch.no_grad():
-                    ref_dists = reference(inputs, tokens[idx], masks[idx])
+                if ref_all is not None:
+                    ref_dists = ref_all[idx]
+                else:
+                    with torch.no_grad():
+                        ref_dists = reference(inputs, tokens[idx], masks[idx], visual=vis)
                 kl = exact_kl(out.log_dists, ref_dists, masks[idx])
             else:
                 kl = torch.zeros(())

@@ -185,7 +185,8 @@ class Collector:
                 actions[slot] = out.actions[j]
                 flight = self._flights[slot]
                 flight.traj.append(buf.add(obs_batch[j], out.tokens[j], out.mask[j], out.logprobs[j],
-                                           float(out.values[j]), flight.task.id, bool(out.actions[j]["invalid"])))
+                                           float(out.values[j]), flight.task.id, bool(out.actions[j]["invalid"]),
+                                           visual=None if out.visual is None else out.visual[j]))
             t1 = time.perf_counter()
             self._obs, rewards, terminated, truncated, infos = venv.step(actions)
             self.timings["policy_s"] += t1 - t0
@@ -233,15 +234,15 @@ class Collector:
 
     def _bootstrap(self, buf: RolloutBuffer, segments: list[tuple[list[int], dict | None]]) -> None:
         """next_value: V of the next step inside a segment; V(the state reached) where the time
-        limit truncated the episode or the epoch cut it; 0 on termination."""
-        from recoverfly.policy.decode import act
+        limit truncated the episode or the epoch cut it; 0 on termination. The value of a state
+        reached is a prefill's (`state_values`): the same as `act`'s, without decoding an action."""
+        from recoverfly.policy.decode import state_values
         from recoverfly.policy.inputs import build_inputs
 
         finals = [(rows, obs) for rows, obs in segments if obs is not None]
         if finals:
-            out = act(self.policy, build_inputs(self.policy, [obs for _, obs in finals]), greedy=True,
-                      temperature=self.temperature, generator=None)
-            for (rows, _), v in zip(finals, out.values.tolist()):
+            values = state_values(self.policy, build_inputs(self.policy, [obs for _, obs in finals]))
+            for (rows, _), v in zip(finals, values.tolist()):
                 buf.next_values[rows[-1]] = float(v)
         for rows, _ in segments:
             if len(rows) > 1:

@@ -207,18 +207,23 @@ def print_memory_report(policy, device) -> None:
 
 
 def reference_fn(policy, cfg: RecoverflyConfig):
-    """The frozen reference's log-distributions over the valid action tokens."""
+    """The frozen reference's log-distributions over the valid action tokens: `ref(inputs,
+    tokens, mask, visual=None)`, `visual` the policy's visual tokens of the inputs when its
+    vision encoder is frozen (the adapter-disabled reference shares it; a full fine-tune's
+    frozen copy encodes the images itself)."""
     from recoverfly.policy.decode import evaluate_actions
 
     if cfg.ppo.finetune == "lora":
-        def ref(inputs, tokens, mask):
+        def ref(inputs, tokens, mask, visual=None):
             with policy.reference_mode():
-                return evaluate_actions(policy, inputs, tokens, mask, temperature=cfg.ppo.temperature).log_dists
+                return evaluate_actions(policy, inputs, tokens, mask, temperature=cfg.ppo.temperature,
+                                        visual=visual).log_dists
         return ref
     frozen = copy.deepcopy(policy).eval()
     for p in frozen.parameters():
         p.requires_grad_(False)
-    return lambda inputs, tokens, mask: evaluate_actions(frozen, inputs, tokens, mask, temperature=cfg.ppo.temperature).log_dists
+    return lambda inputs, tokens, mask, visual=None: evaluate_actions(frozen, inputs, tokens, mask,
+                                                                      temperature=cfg.ppo.temperature).log_dists
 
 
 def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out: Path | None = None,
