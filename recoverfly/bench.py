@@ -105,7 +105,7 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     from recoverfly.rl import log_keys
     from recoverfly.rl.ppo import planned_optimizer_steps, ppo_update
     from recoverfly.rl.rollout import Collector
-    from recoverfly.rl.trainer import reference_fn
+    from recoverfly.rl.reference import reference_fn
     from recoverfly.sim.vector import VectorEnv
 
     configure_torch(cfg.run.threads)

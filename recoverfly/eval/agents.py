@@ -15,7 +15,8 @@ import numpy as np
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EpisodeRecord
-from recoverfly.errors import MissingPrerequisite, UserError
+from recoverfly.errors import UserError
+from recoverfly.rl.run_dir import fingerprint, newest_checkpoint, policy_name, resolve_checkpoint
 
 BASELINES = ("expert", "random", "fixed")
 
@@ -104,7 +105,6 @@ class PolicyAgent:
         from recoverfly.policy.checkpoint import load_policy
         from recoverfly.policy.device import check_device
         from recoverfly.rl.loop import configure_torch
-        from recoverfly.rl.trainer import fingerprint
 
         self.name = name or checkpoint.name
         self.fingerprint = fingerprint(checkpoint)  # which training produced it: stale results are refused
@@ -134,23 +134,6 @@ class PolicyAgent:
         return out.actions
 
 
-CHECKPOINT_ORDER = ("stage2", "stage1", "init")
-
-
-def newest_checkpoint(cfg: RecoverflyConfig) -> Path:
-    """The newest of RUN_DIR/stage2, stage1, init."""
-    from recoverfly.rl.trainer import resolve_checkpoint
-
-    for name in CHECKPOINT_ORDER:
-        try:
-            return resolve_checkpoint(cfg.run_dir / name, "")
-        except MissingPrerequisite:
-            continue
-    raise MissingPrerequisite(
-        f"no policy checkpoint in {cfg.run_dir} (looked for stage2, stage1, init): run `recoverfly pretrain` first"
-    )
-
-
 def make_agent(cfg: RecoverflyConfig, policy: str | None) -> Agent:
     """`expert | random | fixed | CHECKPOINT_DIR`, or the newest checkpoint of the run."""
     if policy == "expert":
@@ -161,11 +144,8 @@ def make_agent(cfg: RecoverflyConfig, policy: str | None) -> Agent:
         return FixedAgent(cfg)
     if policy is None:
         checkpoint = newest_checkpoint(cfg)
-        return PolicyAgent(cfg, checkpoint, name=checkpoint.parent.name if checkpoint.name == "policy" else None)
-    from recoverfly.rl.trainer import resolve_checkpoint
-
+        return PolicyAgent(cfg, checkpoint, name=policy_name(checkpoint))
     path = Path(policy)
     if not path.exists():
         raise UserError(f"--policy {policy!r}: not a baseline ({', '.join(BASELINES)}) nor an existing checkpoint directory")
-    name = path.parent.name if path.name == "policy" else path.name  # RUN/stage1/policy -> stage1
-    return PolicyAgent(cfg, resolve_checkpoint(path, "recoverfly pretrain"), name=name)
+    return PolicyAgent(cfg, resolve_checkpoint(path, "recoverfly pretrain"), name=policy_name(path))

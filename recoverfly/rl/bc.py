@@ -19,10 +19,10 @@ import torch
 from recoverfly.config import RecoverflyConfig
 from recoverfly.errors import UserError
 from recoverfly.progress import Bars
-from recoverfly.io import write_json
-from recoverfly.rl.loop import STATE_FILE, TrainLoop, configure_torch, seed_everything, state_meta
+from recoverfly.rl.loop import TrainLoop, configure_torch, print_memory_report, seed_everything, state_meta
 from recoverfly.rl.optim import split_params
 from recoverfly.rl.rollout import POLICY_KEYS, policy_obs
+from recoverfly.rl.run_dir import POLICY_DIR, STATE_FILE, is_complete, mark_pretrained, pretrain_dir, pretrain_hash
 
 DIRECTION_PHRASES = ("straight ahead", "forward-right", "to your right", "to your right rear",
                      "forward-left", "to your left", "to your left rear", "")
@@ -171,10 +171,9 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
     from recoverfly.data.prepare import load_dataset
     from recoverfly.policy.checkpoint import save_policy
     from recoverfly.policy.model import enable_lora, merge_lora
-    from recoverfly.rl.trainer import META_FILE, POLICY_DIR, is_complete, print_memory_report
 
-    out = Path(out) if out else cfg.run_dir / "init"
-    meta = {"stage": 0, "config": cfg.section_hash("run", "data", "sim", "events", "prompt", "policy", "bc")}
+    out = pretrain_dir(cfg, out)
+    meta = {"stage": 0, "config": pretrain_hash(cfg)}
     if is_complete(out, meta):
         return out
     if restart_stale and state_meta(out) not in (None, meta):
@@ -233,7 +232,7 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
     if policy.has_adapter:
         merge_lora(policy)
     save_policy(policy, out / POLICY_DIR, extra={"stage": 0})
-    write_json(out / META_FILE, {**meta, "complete": True})
+    mark_pretrained(out, meta)
     return out
 
 

@@ -11,16 +11,17 @@ from __future__ import annotations
 import json
 import os
 import random
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from recoverfly.errors import UserError
+from recoverfly.policy.device import format_memory_report, memory_report
 from recoverfly.rl.distributed import DistContext
+from recoverfly.rl.run_dir import LOG_FILE, STATE_FILE
 
-STATE_FILE = "train_state.pt"
-LOG_FILE = "log.jsonl"
 
 
 class TrainingDiverged(UserError):
@@ -37,6 +38,11 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+def print_memory_report(policy, device) -> None:
+    """Parameter count, trainable share and peak memory, on stderr at the start of a run."""
+    print(format_memory_report(memory_report(policy, device)), file=sys.stderr)
 
 
 class TrainLoop:

@@ -13,7 +13,6 @@ continue`, the paper's App. A.2) with a frozen copy of it as the reference: KL 0
 
 from __future__ import annotations
 
-import copy
 import shutil
 import time
 from collections import Counter
@@ -23,70 +22,15 @@ import numpy as np
 import torch
 
 from recoverfly.config import RecoverflyConfig
-from recoverfly.errors import MissingPrerequisite, UserError
+from recoverfly.errors import UserError
 from recoverfly.progress import Bars
 from recoverfly.rl import log_keys as K
 from recoverfly.rl.distributed import init_distributed
-from recoverfly.io import write_json
-from recoverfly.rl.loop import LOG_FILE, STATE_FILE, TrainLoop, configure_torch, seed_everything, state_meta
+from recoverfly.rl.loop import TrainLoop, configure_torch, print_memory_report, seed_everything, state_meta
+from recoverfly.rl.reference import reference_fn
 from recoverfly.rl.rollout import Collector, event_counts, mean_or_zero, sorted_counts, step_event_counts
-
-POLICY_DIR = "policy"
-CHECKPOINT_DIR = "checkpoint"  # the policy after the last saved epoch of a stage still running
-META_FILE = "train_meta.json"
-POOL_FILE = "replay_pool.json"
-
-
-def resolve_checkpoint(path: Path, command: str) -> Path:
-    """A stage directory (holding `policy/`) or a policy directory itself."""
-    from recoverfly.policy.checkpoint import is_checkpoint
-
-    path = Path(path)
-    for candidate in (path / POLICY_DIR, path):
-        if is_checkpoint(candidate):
-            return candidate
-    raise MissingPrerequisite(f"no policy checkpoint at {path}: run `{command}` first")
-
-
-def stage_dirs(cfg: RecoverflyConfig, stage: int, init: Path | None, out: Path | None) -> tuple[Path, Path]:
-    default_init = cfg.run_dir / ("init" if stage == 1 else "stage1")
-    return Path(init) if init else default_init, Path(out) if out else cfg.run_dir / f"stage{stage}"
-
-
-def stage_hash(cfg: RecoverflyConfig) -> str:
-    return cfg.section_hash("run", "data", "sim", "events", "reward", "prompt", "policy", "ppo", "replay", "curriculum", "kl")
-
-
-def is_complete(out: Path, meta: dict) -> bool:
-    import json
-
-    path = Path(out) / META_FILE
-    if not path.is_file() or not (Path(out) / POLICY_DIR).is_dir():
-        return False
-    done = json.loads(path.read_text())
-    return done.get("complete") is True and all(done.get(k) == v for k, v in meta.items())
-
-
-def fingerprint(checkpoint: Path) -> str | None:
-    """The config hash the checkpoint's stage was trained with (stale-output detection)."""
-    import json
-
-    for d in (Path(checkpoint), Path(checkpoint).parent):
-        if (d / META_FILE).is_file():
-            done = json.loads((d / META_FILE).read_text())
-            return done.get("fingerprint", done.get("config"))
-    return None
-
-
-def finish_meta(out: Path, meta: dict) -> None:
-    """Mark a stage complete; its fingerprint covers its config *and* what it started from,
-    so retraining anything upstream makes everything downstream stale."""
-    import hashlib
-    import json
-
-    chain = hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:16]
-    write_json(Path(out) / META_FILE, {**meta, "complete": True, "fingerprint": chain})
-
+from recoverfly.rl.run_dir import (CHECKPOINT_DIR, POLICY_DIR, POOL_FILE, clear_stage, finish_meta, fingerprint,
+                                   is_complete, resolve_checkpoint, stage_dirs, stage_hash)
 
 class TaskSource:
     """Fresh tasks from the scene sampler, replays from the failure pool, mixed at ratio eta.
@@ -197,35 +141,6 @@ def prepare_finetune(policy, cfg: RecoverflyConfig) -> None:
         policy.set_full_finetune()
 
 
-def print_memory_report(policy, device) -> None:
-    """Parameter count, trainable share and peak memory, on stderr at the start of a run."""
-    import sys
-
-    from recoverfly.policy.device import format_memory_report, memory_report
-
-    print(format_memory_report(memory_report(policy, device)), file=sys.stderr)
-
-
-def reference_fn(policy, cfg: RecoverflyConfig):
-    """The frozen reference's log-distributions over the valid action tokens: `ref(inputs,
-    tokens, mask, visual=None)`, `visual` the policy's visual tokens of the inputs when its
-    vision encoder is frozen (the adapter-disabled reference shares it; a full fine-tune's
-    frozen copy encodes the images itself)."""
-    from recoverfly.policy.decode import evaluate_actions
-
-    if cfg.ppo.finetune == "lora":
-        def ref(inputs, tokens, mask, visual=None):
-            with policy.reference_mode():
-                return evaluate_actions(policy, inputs, tokens, mask, temperature=cfg.ppo.temperature,
-                                        visual=visual).log_dists
-        return ref
-    frozen = copy.deepcopy(policy).eval()
-    for p in frozen.parameters():
-        p.requires_grad_(False)
-    return lambda inputs, tokens, mask, visual=None: evaluate_actions(frozen, inputs, tokens, mask,
-                                                                      temperature=cfg.ppo.temperature).log_dists
-
-
 def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out: Path | None = None,
                 resume: bool = False, stop_after: int | None = None, progress: bool = True, venv_factory=None,
                 restart_stale: bool = False) -> Path:
@@ -247,9 +162,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     if is_complete(out, meta):
         return out
     if restart_stale and state_meta(out) not in (None, meta):
-        for name in (STATE_FILE, LOG_FILE, POOL_FILE, META_FILE):
-            (out / name).unlink(missing_ok=True)
-        shutil.rmtree(out / CHECKPOINT_DIR, ignore_errors=True)
+        clear_stage(out)
     dist = init_distributed(cfg.run.device)
     configure_torch(cfg.run.threads)
     out.mkdir(parents=True, exist_ok=True)
