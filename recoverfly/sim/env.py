@@ -1,9 +1,10 @@
-"""`UavVlnEnv`: the gymnasium environment of one drone in one PyBullet world.
+"""`UavVlnEnv`: the gymnasium environment of one drone in one simulated scene.
 
 A step rotates, then translates the kinematic drone (blocked moves leave it in place), renders
-front RGB + depth and down RGB, runs the event tracker and computes the eq. 2 reward. Worlds
-are cached per scene id (LRU, `max_worlds`, default 1 = only the current scene's world): an
-episode in the same scene only re-places the objects; a new scene closes the oldest world.
+front RGB + depth and down RGB, runs the event tracker and computes the eq. 2 reward. The
+simulator is a backend (`sim/backend.py`; PyBullet's `World` unless `backend_factory` says
+otherwise), one per scene, cached per scene id (LRU, `max_worlds`, default 1 = only the current
+scene's): an episode in the same scene only re-places the objects; a new scene closes the oldest.
 """
 
 from __future__ import annotations
@@ -19,11 +20,13 @@ from gymnasium.envs.registration import register, registry
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EpisodeRecord, ObjectRecord
-from recoverfly.rl.reward import reward_terms
-from recoverfly.sim.events import PAPER_RULES, EpisodeRules, EventTracker
+from recoverfly.sim.backend import BackendFactory, SimBackend
+from recoverfly.sim.events import PAPER_RULES, EpisodeRules, EventTracker, depth_too_close
+from recoverfly.sim.kinematics import DronePose, kinematic_step
 from recoverfly.sim.prompt import PROMPT_CHARSET, PromptBuilder
+from recoverfly.sim.reward import reward_terms
 from recoverfly.sim.scene_spec import ObjectSpec, SceneSpec
-from recoverfly.sim.world import DronePose, World, kinematic_step
+from recoverfly.sim.world import World
 
 ENV_ID = "recoverfly/UavVln-v0"
 
@@ -56,7 +59,7 @@ def parse_action(action: Any, cfg: RecoverflyConfig) -> tuple[np.ndarray, bool, 
 
 
 class UavVlnEnv(gym.Env):
-    """Target-object search flight; see the module docstring and ARCHITECTURE.md for the API."""
+    """Target-object search flight; see the module docstring and docs/ARCHITECTURE.md for the API."""
 
     metadata = {"render_modes": []}
 
@@ -68,13 +71,15 @@ class UavVlnEnv(gym.Env):
         default_episode: EpisodeRecord | None = None,
         max_worlds: int = 1,
         rules: EpisodeRules = PAPER_RULES,
+        backend_factory: BackendFactory | None = None,
     ):
         self.cfg = cfg
         self.scene_lookup = scene_lookup or _default_scene_lookup
         self.object_builder = object_builder or _default_object_builder
+        self.backend_factory = backend_factory or World
         self.default_episode = default_episode
         self.max_worlds = max(1, int(max_worlds))
-        self._worlds: OrderedDict[str, World] = OrderedDict()
+        self._worlds: OrderedDict[str, SimBackend] = OrderedDict()
         n = cfg.sim.image_size
         a = cfg.sim.actions
         self.observation_space = spaces.Dict({
@@ -91,20 +96,20 @@ class UavVlnEnv(gym.Env):
             "invalid": spaces.Discrete(2),
         })
         self.tracker = EventTracker(cfg.events, rules)  # training: the paper's rules; evaluation: eval.*
-        self.world: World | None = None
+        self.world: SimBackend | None = None  # the current scene's backend
         self.episode: EpisodeRecord | None = None
         self.pose: DronePose | None = None
         self._done = True
 
     # -- worlds --------------------------------------------------------------------------
-    def _world_for(self, scene_id: str) -> World:
+    def _world_for(self, scene_id: str) -> SimBackend:
         if scene_id in self._worlds:
             self._worlds.move_to_end(scene_id)
             return self._worlds[scene_id]
         while len(self._worlds) >= self.max_worlds:
             _, old = self._worlds.popitem(last=False)
             old.close()
-        world = World(self.scene_lookup(scene_id, self.cfg.data), self.cfg.sim)
+        world = self.backend_factory(self.scene_lookup(scene_id, self.cfg.data), self.cfg.sim)
         self._worlds[scene_id] = world
         return world
 
@@ -148,7 +153,7 @@ class UavVlnEnv(gym.Env):
                 moved = math.dist(self.pose.position, new.position)
                 self.pose = new
         obs = self._observe()
-        if not collided and not land and self.world.depth_too_close(obs["front_depth"]):
+        if not collided and not land and depth_too_close(obs["front_depth"], self.cfg.sim):
             collided = True
         self.path_length += moved
         self.steps += 1

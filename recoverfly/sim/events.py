@@ -27,7 +27,9 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
-from recoverfly.config.sim import EventsConfig
+import numpy as np
+
+from recoverfly.config.sim import EventsConfig, SimConfig
 
 
 @dataclass(frozen=True)
@@ -131,3 +133,9 @@ class EventTracker:
             return True
         self.early_end = self.early_end or not inside
         return self.oracle_success
+
+
+def depth_too_close(front_depth: np.ndarray, sim_cfg: SimConfig) -> bool:
+    """The paper's depth check, a collision: too large a share of front pixels closer than the limit."""
+    close = np.count_nonzero(front_depth < sim_cfg.depth_collision_distance)
+    return close > sim_cfg.depth_collision_fraction * front_depth.size

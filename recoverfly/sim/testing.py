@@ -1,4 +1,5 @@
-"""Small hand-made scenes, objects and episodes for tests and the env benchmark.
+"""Small hand-made scenes, objects and episodes for tests and the env benchmark, and an
+analytic simulator backend (`GeometryBackend`) that shows the env runs without PyBullet.
 
 Everything here is a module-level function of plain arguments, so it pickles into vector-env
 worker processes. Fixture scenes are named by id (`fixture_scene(scene_id)`):
@@ -14,8 +15,13 @@ import math
 
 import numpy as np
 
+from recoverfly.config.sim import SimConfig
 from recoverfly.data.episodes import EpisodeRecord, ObjectRecord, Pose
-from recoverfly.sim.scene_spec import Box, ObjectSpec, SceneSpec
+from recoverfly.data.occupancy import Geometry
+from recoverfly.sim.backend import outside_limits
+from recoverfly.sim.kinematics import DronePose
+from recoverfly.sim.objects import world_parts
+from recoverfly.sim.scene_spec import Box, ObjectSpec, SceneSpec, Vec3
 
 GROUND = (0.45, 0.5, 0.4, 1.0)
 GREY = (0.6, 0.6, 0.62, 1.0)
@@ -97,3 +103,41 @@ def city_episodes(n: int, seed: int = 0) -> list[EpisodeRecord]:
         yaw = float(rng.uniform(-math.pi, math.pi))
         out.append(fixture_episode("fixture-city", (sx, sy, 8.0, yaw), (tx, ty, 0.0), episode_id=f"city-{len(out)}"))
     return out
+
+
+class GeometryBackend:
+    """A simulator backend (`sim/backend.py`) without PyBullet: collisions from the expert's
+    conservative numpy geometry (`data/occupancy.py`), flat images (ground colour, sky above
+    the horizon) and a depth image at the far plane. For tests: it flies the same kinematics,
+    events and reward as the PyBullet world, and counts its calls."""
+
+    SKY = (150, 190, 235)
+
+    def __init__(self, scene: SceneSpec, sim_cfg: SimConfig):
+        self.scene, self.cfg = scene, sim_cfg
+        self.static = Geometry.from_scene(scene)
+        self.geometry = self.static
+        self.calls = {"place_objects": 0, "sweep": 0, "render": 0}
+
+    def place_objects(self, objects: list[ObjectSpec], target_index: int = 0) -> None:
+        self.calls["place_objects"] += 1
+        parts = [part for obj in objects for part in world_parts(obj)]
+        self.geometry = self.static.merged(Geometry.from_primitives(parts))
+
+    def sweep(self, p0: Vec3, p1: Vec3) -> bool:
+        self.calls["sweep"] += 1
+        if outside_limits(p0, self.scene, self.cfg) or outside_limits(p1, self.scene, self.cfg):
+            return True
+        return self.geometry.segment_hits(p0, p1, self.cfg.drone_radius)
+
+    def render(self, pose: DronePose) -> dict[str, np.ndarray]:
+        self.calls["render"] += 1
+        n = self.cfg.image_size
+        ground = np.asarray([round(255 * c) for c in self.scene.ground_rgba[:3]], np.uint8)
+        front = np.empty((n, n, 3), np.uint8)
+        front[: n // 2], front[n // 2:] = self.SKY, ground
+        down = np.broadcast_to(ground, (n, n, 3)).copy()
+        return {"front_rgb": front, "down_rgb": down, "front_depth": np.full((n, n), self.cfg.far, np.float32)}
+
+    def close(self) -> None:
+        pass

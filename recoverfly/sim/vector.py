@@ -9,10 +9,14 @@ slots and talking over a pipe; the camera images come back through shared memory
 (`ObsBuffer`). A worker that dies is restarted and every episode it was running is re-run from
 its start: that slot's observation is the episode's first observation again and
 `infos[i]["restarted"] = True` (the caller discards the partial trajectory). Nothing is dropped.
+
+Each slot's env comes from `env_factory()` (default: a `UavVlnEnv` over PyBullet with the given
+scene lookup, object builder and episode rules), so the same vector runs any simulator backend.
 """
 
 from __future__ import annotations
 
+import functools
 import multiprocessing as mp
 import time
 import traceback
@@ -23,9 +27,11 @@ import numpy as np
 from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EpisodeRecord
 from recoverfly.sim.events import PAPER_RULES, EpisodeRules
+from recoverfly.sim.env import UavVlnEnv
 from recoverfly.sim.obs_buffer import ObsBuffer
 
 EpisodeSource = Callable[[int], EpisodeRecord | None]
+EnvFactory = Callable[[], UavVlnEnv]  # picklable (a module-level function or a partial of one) for workers
 POLL_S = 0.05
 
 
@@ -77,18 +83,12 @@ def _trace(env, episode: EpisodeRecord, actions: list, keys: tuple[str, ...]) ->
     return out
 
 
-def _make_envs(cfg, slots, scene_lookup, object_builder, rules) -> dict:
-    from recoverfly.sim.env import UavVlnEnv
-
-    return {s: UavVlnEnv(cfg, scene_lookup, object_builder, rules=rules) for s in slots}
-
-
 class _Server:
     """One backend's envs, answering commands, and the time spent inside them: `busy` returns
     the seconds served since the last `busy` (what `bench env` compares with the wall time)."""
 
-    def __init__(self, cfg, slots, scene_lookup, object_builder, rules):
-        self.envs = _make_envs(cfg, slots, scene_lookup, object_builder, rules)
+    def __init__(self, env_factory: EnvFactory, slots):
+        self.envs = {s: env_factory() for s in slots}
         self.busy_s = 0.0
 
     def __call__(self, cmd: str, payload: dict):
@@ -106,8 +106,8 @@ class _Server:
             env.close()
 
 
-def _worker_main(conn, cfg, slots, scene_lookup, object_builder, rules, buffer: ObsBuffer) -> None:
-    server = _Server(cfg, slots, scene_lookup, object_builder, rules)
+def _worker_main(conn, env_factory: EnvFactory, slots, buffer: ObsBuffer) -> None:
+    server = _Server(env_factory, slots)
     try:
         while True:
             cmd, payload = conn.recv()
@@ -126,9 +126,9 @@ def _worker_main(conn, cfg, slots, scene_lookup, object_builder, rules, buffer: 
 class _InProcess:
     """Envs in this process; never crashes, so it is never restarted."""
 
-    def __init__(self, cfg, slots, scene_lookup, object_builder, rules):
+    def __init__(self, env_factory: EnvFactory, slots):
         self.slots = slots
-        self.server = _Server(cfg, slots, scene_lookup, object_builder, rules)
+        self.server = _Server(env_factory, slots)
         self._result: dict | None = None
 
     def submit(self, cmd: str, payload: dict) -> None:
@@ -145,18 +145,17 @@ class _InProcess:
 class _Process:
     """One worker process and its pipe; `collect` raises ConnectionError if the worker died."""
 
-    def __init__(self, ctx, cfg, slots, scene_lookup, object_builder, rules):
+    def __init__(self, ctx, env_factory: EnvFactory, slots, image_size: int):
         self.slots = slots
-        self.buffer = ObsBuffer(ctx, cfg.sim.image_size, slots)  # outlives restarts
-        self._args = (ctx, cfg, slots, scene_lookup, object_builder, rules)
+        self.buffer = ObsBuffer(ctx, image_size, slots)  # outlives restarts
+        self._ctx, self._env_factory = ctx, env_factory
         self._cmd = ""
         self._start()
 
     def _start(self) -> None:
-        ctx, cfg, slots, scene_lookup, object_builder, rules = self._args
-        self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_main,
-                                args=(child, cfg, slots, scene_lookup, object_builder, rules, self.buffer), daemon=True)
+        self.conn, child = self._ctx.Pipe()
+        self.proc = self._ctx.Process(target=_worker_main, args=(child, self._env_factory, self.slots, self.buffer),
+                                      daemon=True)
         self.proc.start()
         child.close()  # so the parent sees EOF when the worker dies
 
@@ -234,6 +233,7 @@ class VectorEnv:
         start_method: str = "spawn",
         max_restarts: int = 3,
         rules: EpisodeRules = PAPER_RULES,
+        env_factory: EnvFactory | None = None,
     ):
         if num_envs < 1:
             raise ValueError("num_envs must be at least 1")
@@ -244,12 +244,16 @@ class VectorEnv:
         self.max_restarts = max_restarts
         self.episodes: list[EpisodeRecord | None] = [None] * num_envs
         self.restarts = 0
+        if env_factory is None:
+            env_factory = functools.partial(UavVlnEnv, cfg, scene_lookup, object_builder, rules=rules)
+        elif scene_lookup is not None or object_builder is not None or rules != PAPER_RULES:
+            raise ValueError("pass scene_lookup, object_builder and rules to the env_factory, not to VectorEnv")
         shares = [list(map(int, a)) for a in np.array_split(np.arange(num_envs), max(1, min(num_workers, num_envs)))]
         if num_workers <= 0:
-            self._backends = [_InProcess(cfg, list(range(num_envs)), scene_lookup, object_builder, rules)]
+            self._backends = [_InProcess(env_factory, list(range(num_envs)))]
         else:
             ctx = mp.get_context(start_method)
-            self._backends = [_Process(ctx, cfg, s, scene_lookup, object_builder, rules) for s in shares]
+            self._backends = [_Process(ctx, env_factory, s, cfg.sim.image_size) for s in shares]
         self._owner = {s: b for b, be in enumerate(self._backends) for s in be.slots}
 
     # -- the round trip with crash recovery -------------------------------------------------

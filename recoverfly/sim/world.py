@@ -1,7 +1,7 @@
 """The PyBullet world of one scene: scene database, renderer and collision-query engine.
 
 The drone is kinematic and has no PyBullet body: `stepSimulation` is never called. Collisions
-are swept-sphere queries (a capsule along each motion segment, SIM.md 4.2) so no step can
+are swept-sphere queries (a capsule along each motion segment) so no step can
 tunnel through a thin wall; ground, ceiling and map bounds are tested analytically. The scene
 is built once per `World`; an episode only re-places its target and distractor objects.
 """
@@ -9,42 +9,19 @@ is built once per `World`; an episode only re-places its target and distractor o
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import pybullet as p
 
 from recoverfly.config.sim import SimConfig
+from recoverfly.sim.backend import outside_limits
+from recoverfly.sim.events import depth_too_close
+from recoverfly.sim.kinematics import DronePose
 from recoverfly.sim.scene_spec import Box, Cylinder, ObjectSpec, Primitive, SceneSpec, Sphere, Vec3
 
 CAPSULE_STEP_M = 0.1  # capsule lengths are quantised up to this, so the cache stays small
 PURE_YAW_EPS_M = 1e-6  # a segment shorter than this is checked with a sphere
 GROUND_TILE_M = 100.0  # ground is visual-only tiles (TinyRenderer copes badly with huge triangles)
-
-
-@dataclass(frozen=True)
-class DronePose:
-    """Kinematic drone state; yaw 0 looks along +x, positive yaw turns left."""
-
-    x: float
-    y: float
-    z: float
-    yaw: float
-
-    @property
-    def position(self) -> Vec3:
-        return (self.x, self.y, self.z)
-
-
-def wrap_angle(a: float) -> float:
-    """Wrap an angle to [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def kinematic_step(pose: DronePose, dx: float, dz: float, dpsi: float) -> DronePose:
-    """Rotate first, then move `dx` along the new heading and `dz` vertically."""
-    yaw = wrap_angle(pose.yaw + dpsi)
-    return DronePose(pose.x + dx * math.cos(yaw), pose.y + dx * math.sin(yaw), pose.z + dz, yaw)
 
 
 def _yaw_quat(yaw: float) -> tuple[float, float, float, float]:
@@ -74,7 +51,6 @@ class World:
         self._capsules: dict[int, int] = {}
         self._object_bodies: list[int] = []
         self.target_bodies: tuple[int, ...] = ()
-        self.ceiling = sim_cfg.max_altitude  # SceneSpec.ceiling is nominal; the config decides
         n = sim_cfg.image_size
         self._proj = p.computeProjectionMatrixFOV(sim_cfg.fov_deg, 1.0, sim_cfg.near, sim_cfg.far)
         self._size = n
@@ -159,12 +135,7 @@ class World:
         return self._capsules[k], k * CAPSULE_STEP_M
 
     def outside_limits(self, pt: Vec3) -> bool:
-        """Ground clearance, ceiling and map bounds, tested analytically for the sphere at `pt`."""
-        r = self.cfg.drone_radius
-        xmin, ymin, xmax, ymax = self.scene.bounds
-        x, y, z = pt
-        return (z - r < self.cfg.min_altitude or z > self.ceiling
-                or x - r < xmin or x + r > xmax or y - r < ymin or y + r > ymax)
+        return outside_limits(pt, self.scene, self.cfg)
 
     def sweep(self, p0: Vec3, p1: Vec3) -> bool:
         """True if the drone's sphere hits anything moving in a straight line from p0 to p1."""
@@ -252,9 +223,7 @@ class World:
             self._camera(down_view, False)
 
     def depth_too_close(self, front_depth: np.ndarray) -> bool:
-        """The paper's depth check: too large a share of front pixels closer than the limit."""
-        close = np.count_nonzero(front_depth < self.cfg.depth_collision_distance)
-        return close > self.cfg.depth_collision_fraction * front_depth.size
+        return depth_too_close(front_depth, self.cfg)
 
     def target_pixels(self, pose: DronePose) -> tuple[int, int]:
         """Pixels of the target in the front and down views (segmentation mask)."""

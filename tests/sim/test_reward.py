@@ -3,7 +3,7 @@
 import pytest
 
 from recoverfly.config.sim import RewardConfig
-from recoverfly.rl.reward import reward_terms, step_reward
+from recoverfly.sim.reward import reward_terms, step_reward
 
 R = RewardConfig()
 

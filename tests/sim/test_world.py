@@ -6,7 +6,8 @@ import pytest
 
 from recoverfly.config.sim import SimConfig
 from recoverfly.data.episodes import ObjectRecord
-from recoverfly.sim.world import DronePose, World, kinematic_step, wrap_angle
+from recoverfly.sim.kinematics import DronePose, kinematic_step, wrap_angle
+from recoverfly.sim.world import World
 from recoverfly.sim.testing import fixture_object, fixture_scene
 
 CFG = SimConfig(image_size=64)
