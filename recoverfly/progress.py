@@ -1,5 +1,6 @@
 """Rich progress bars for long commands, on stderr (stdout keeps results and `--json`);
-silent when disabled (tests, --json, non-main ranks)."""
+silent when disabled (tests, --json, non-main ranks) and when stderr is not a terminal (a log
+file or a pipe gets no bar frames, and an error stays the only line there)."""
 
 from __future__ import annotations
 
@@ -31,11 +32,12 @@ class Bars:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
             from rich.table import Column
 
+            console = stderr_console()
             self._label = Column(no_wrap=True)
             self._progress = Progress(
                 TextColumn("{task.description}", table_column=self._label), BarColumn(bar_width=BAR_WIDTH),
                 MofNCompleteColumn(), "{task.fields[info]}", TimeElapsedColumn(), TimeRemainingColumn(),
-                console=stderr_console())
+                console=console, disable=not console.is_terminal)
             self._progress.__enter__()
         return self
 

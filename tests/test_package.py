@@ -80,11 +80,20 @@ def test_checkpoint_directories_follow_the_umask(tiny_run, tmp_path):
 
 def test_progress_is_on_stderr_and_keeps_its_label_at_80_columns(monkeypatch):
     assert progress.stderr_console().stderr
+    quiet = io.StringIO()
+    monkeypatch.setattr(progress, "stderr_console", lambda: Console(file=quiet, width=80, force_terminal=False))
+    with progress.Bars() as bars:  # not a terminal (a log, a pipe): no bar frames at all
+        bars.advance(bars.add("stage 1", 8), info="SR 12%")
+    assert quiet.getvalue() == ""
     buf = io.StringIO()
-    monkeypatch.setattr(progress, "stderr_console", lambda: Console(file=buf, width=80, force_terminal=False))
+    monkeypatch.setattr(progress, "stderr_console", lambda: Console(file=buf, width=80, force_terminal=True,
+                                                                    color_system=None))
     with progress.Bars() as bars:
         bars.add("render demonstrations", 8)
         task = bars.add("stage 1", 8)
         bars.advance(task, info="SR 12%  return +0.12  kl_ref 0.0012  pool {'active': 3, 'retired': 1, 'solved': 4}")
-    lines = [line for line in buf.getvalue().splitlines() if line.startswith("stage 1")]
-    assert lines and all(len(line) <= 80 and "1/8" in line and "…" in line for line in lines)
+    lines = [line.split("\r")[-1] for line in buf.getvalue().splitlines() if "stage 1" in line]
+    lines = [line[line.index("stage 1"):] for line in lines if "stage 1" in line]
+    last = lines[-1]  # the final frame
+    assert len(last) <= 80 and last.startswith("stage 1 ") and "1/8" in last and last.rstrip().endswith("-:--:--")
+    assert "…" in last  # the info was cut, not the label

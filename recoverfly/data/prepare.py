@@ -197,8 +197,9 @@ def prepare_data(cfg, out: Path | None = None, force: bool = False, progress: bo
 
             from recoverfly.progress import stderr_console
 
+            console = stderr_console()
             with Progress(TextColumn("prepare-data"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                          console=stderr_console()) as bar:
+                          console=console, disable=not console.is_terminal) as bar:
                 task = bar.add_task("episodes", total=total)
                 for split in SPLITS:
                     episodes[split] = generate_split(cfg, split, bar, task, _exclude(split, episodes))
