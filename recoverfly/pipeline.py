@@ -35,6 +35,14 @@ def evaluate_fresh(cfg: RecoverflyConfig, policy: str, out: Path) -> dict:
         return evaluate(cfg, policy=policy, out=out, show=False).metrics
 
 
+def add_to_card(stage_dir: Path, metrics: dict) -> None:
+    """The policy's model card (and its metrics.json) shows this evaluation."""
+    from recoverfly.policy.card import add_evaluation
+    from recoverfly.rl.trainer import resolve_checkpoint
+
+    add_evaluation(resolve_checkpoint(stage_dir, "recoverfly pipeline"), metrics)
+
+
 def train_stages(cfg: RecoverflyConfig, run_dir: Path, init: Path) -> Path:
     """Stage 1 (and stage 2 unless the config is single-stage); returns the final stage dir."""
     from recoverfly.rl.trainer import train_stage
@@ -60,7 +68,7 @@ def train_and_evaluate(cfg: RecoverflyConfig, run_dir: Path, init: Path) -> None
         scfg = cfg if seed == cfg.run.seed else cfg.with_overrides({"run.seed": seed})
         sdir = seed_dir(cfg, run_dir, seed)
         final = train_stages(scfg, sdir, init)
-        evaluate_fresh(scfg, str(final), sdir / "eval" / "final")
+        add_to_card(final, evaluate_fresh(scfg, str(final), sdir / "eval" / "final"))
     listing = {"seeds": {str(s): seed_dir(cfg, run_dir, s).relative_to(run_dir).as_posix() for s in seeds}}
     path = Path(run_dir) / TRAIN_SEEDS_FILE
     if not path.is_file() or json.loads(path.read_text()) != listing:  # an up-to-date run stays untouched
@@ -80,7 +88,7 @@ def run_pipeline(cfg: RecoverflyConfig) -> Path:
     train_and_evaluate(cfg, run_dir, init)
     for name in BASELINES:
         evaluate_fresh(cfg, name, run_dir / "eval" / name)
-    evaluate_fresh(cfg, str(init), run_dir / "eval" / "init")
+    add_to_card(init, evaluate_fresh(cfg, str(init), run_dir / "eval" / "init"))
     build_report(cfg, "all", [run_dir], run_dir / "report")
     return run_dir / "report" / "report.md"
 

@@ -1,18 +1,31 @@
-"""Atomic save / strict load of a policy directory.
+"""Atomic save / strict load of a policy directory, laid out so that Hugging Face tools read it.
 
-Layout:
+Layout (`recoverfly-policy/2`):
 ```
-model.safetensors      every tensor of VlaPolicy (backbone incl. a live LoRA adapter, vision, value head)
-backbone_config.json   the LM's own config (the architecture is rebuilt from it, not from the path)
-tokenizer/             save_pretrained of the tokenizer (action tokens included)
-image_processor/       a VLM backbone's own image processor (only when it has one)
-grammar.json           action ranges, n_bins, token ids
-policy.json            the resolved cfg.policy, the live adapter's LoRA config (or null)
-extra.json             caller's metadata (stage, update, ...)
-manifest.json          written last: the file list; a directory without it is incomplete
+config.json, model.safetensors   the language model as a standard HF model directory
+generation_config.json             (AutoModelForCausalLM.from_pretrained(DIR)); with a live
+                                   adapter these are the base weights under it
+tokenizer.json, tokenizer_config.json, ...   AutoTokenizer.from_pretrained(DIR), action tokens included
+image_processor/         a VLM backbone's own image processor (only when it has one)
+adapter/                 a peft LoRA adapter, unmerged (adapter_config.json + adapter_model.safetensors):
+                         PeftModel.from_pretrained(base LM, DIR/adapter). Either the live adapter
+                         (policy.json "lora" set; its base is DIR itself) or, in a finished RL stage,
+                         the stage's adapter before it was merged into DIR's weights (its base is the
+                         checkpoint the stage started from, adapter_config.json's base_model_name_or_path)
+vision.safetensors       the built-in vision encoder + projector (a VLM's tower is in the model)
+value_head.safetensors   value head
+grammar.json             action ranges, n_bins, token ids
+policy.json              the resolved cfg.policy, the live adapter's LoRA config (or null), the adapter's role
+extra.json               caller's metadata (stage, update, ...)
+config.yaml              the resolved run config (when the caller gave it): `load_policy(DIR)` needs nothing else
+README.md                the model card (recoverfly.policy.card)
+manifest.json            written last: the file list; a directory without it is incomplete
 ```
-Everything is written into a sibling temporary directory that is renamed into place, so a
-kill never leaves a half checkpoint under the final name.
+A merged policy is loaded from its merged weights exactly as it was trained and evaluated (the
+unmerged adapter beside it is for other tools), so saving the adapter changes no result.
+Everything is written into a sibling temporary directory that is renamed into place, so a kill
+never leaves a half checkpoint under the final name. Checkpoints of format 1 (one
+`model.safetensors` of every tensor) still load.
 """
 
 from __future__ import annotations
@@ -25,19 +38,22 @@ from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
-from transformers import AutoConfig, AutoModelForCausalLM
+from transformers import AutoConfig, AutoModelForCausalLM, GenerationConfig
 
 from recoverfly.config.policy import LoraConfig
 from recoverfly.errors import CheckpointError
 from recoverfly.io import temp_dir_beside
 from recoverfly.policy.actions import ActionGrammar
-from recoverfly.policy.model import VlaPolicy, enable_lora
 from recoverfly.policy.device import torch_dtype
+from recoverfly.policy.model import VlaPolicy, enable_lora, merge_lora
 from recoverfly.policy.tokenizer import bind_grammar, load_tokenizer
 from recoverfly.policy.vlm import is_vlm_config, load_image_processor, vlm_from_config
 
-FORMAT = "recoverfly-policy/1"
-FILES = ("model.safetensors", "backbone_config.json", "grammar.json", "policy.json", "extra.json", "tokenizer")
+FORMAT = "recoverfly-policy/2"
+LEGACY_FORMAT = "recoverfly-policy/1"
+ADAPTER_DIR = "adapter"
+CONFIG_FILE = "config.yaml"
+PARTS = {"vision": "vision.safetensors", "value_head": "value_head.safetensors"}  # VlaPolicy attribute -> file
 ARCH_KEYS = ("backbone", "vision", "value_hidden", "value_detach", "action_tokens")
 IMAGE_PROCESSOR_DIR = "image_processor"  # a VLM backbone's own, when it has one
 
@@ -46,17 +62,56 @@ def _write_json(path: Path, data: Any) -> None:
     path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
-def save_policy(policy: VlaPolicy, directory: str | Path, extra: dict[str, Any] | None = None) -> Path:
-    """Write the policy atomically to `directory` (replacing an older checkpoint there)."""
+def lm_state(backbone: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """The LM's weights under its own HF names: every adapter's LoRA tensors left out (the live
+    one and a continued adapter's frozen reference copy), peft's `base_layer` renamed back
+    (clones, so tied weights save as two tensors)."""
+    return {k.replace(".base_layer.", "."): v.detach().cpu().clone()
+            for k, v in backbone.state_dict().items() if "lora_" not in k}
+
+
+def _save_lm(backbone, directory: Path) -> None:
+    save_file(lm_state(backbone), str(directory / "model.safetensors"), metadata={"format": "pt"})
+    backbone.config.architectures = [type(backbone).__name__]
+    backbone.config.save_pretrained(str(directory))
+    GenerationConfig.from_model_config(backbone.config).save_pretrained(str(directory))
+
+
+def _save_adapter(policy: VlaPolicy, directory: Path, base: Path | str) -> None:
+    peft_cfg = policy.peft_model.peft_config["default"]
+    peft_cfg.base_model_name_or_path = str(base)
+    policy.peft_model.save_pretrained(str(directory), selected_adapters=["default"], save_embedding_layers=False)
+
+
+def save_policy(policy: VlaPolicy, directory: str | Path, extra: dict[str, Any] | None = None,
+                config: Any = None, merge_over: str | Path | None = None) -> Path:
+    """Write the policy atomically to `directory` (replacing an older checkpoint there).
+
+    `config`: the run's RecoverflyConfig, saved as config.yaml and summarised in the model card.
+    `merge_over`: the checkpoint the adapter was trained over. The adapter is then saved
+    unmerged under adapter/ (a peft adapter over that checkpoint's LM), merged into the policy
+    (in memory too, as `merge_lora`) and the merged LM is the directory's model. Without it a
+    live adapter stays live: adapter/ over the base weights saved in the directory.
+    """
+    from recoverfly.policy.card import write_card
+
     final = Path(directory)
     tmp = temp_dir_beside(final)
     try:
-        skip = f".{policy.reference_adapter}." if policy.reference_adapter else None  # the frozen copy stays out
-        state = {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()  # clone: tied weights
-                 if skip is None or skip not in k}
-        save_file(state, str(tmp / "model.safetensors"), metadata={"format": FORMAT})
-        _write_json(tmp / "backbone_config.json", policy.backbone.config.to_dict())
-        policy.tokenizer.save_pretrained(str(tmp / "tokenizer"))
+        adapter_role = None
+        if policy.has_adapter:
+            merged = merge_over is not None
+            base = Path(merge_over).resolve() if merged else final.resolve()
+            _save_adapter(policy, tmp / ADAPTER_DIR, base)
+            adapter_role = {"path": ADAPTER_DIR, "merged": merged, "base": str(base)}
+            if merged:
+                merge_lora(policy)
+        _save_lm(policy.backbone, tmp)
+        for attr, name in PARTS.items():
+            if getattr(policy, attr) is not None:  # a VLM has no built-in vision encoder
+                state = {k: v.detach().cpu().clone() for k, v in getattr(policy, attr).state_dict().items()}
+                save_file(state, str(tmp / name), metadata={"format": "pt"})
+        policy.tokenizer.save_pretrained(str(tmp))
         if policy.image_processor is not None:
             policy.image_processor.save_pretrained(str(tmp / IMAGE_PROCESSOR_DIR))
         _write_json(tmp / "grammar.json", policy.grammar.to_dict())
@@ -64,9 +119,14 @@ def save_policy(policy: VlaPolicy, directory: str | Path, extra: dict[str, Any] 
             "format": FORMAT,
             "policy": policy.cfg.model_dump(mode="json"),
             "lora": policy.lora_cfg.model_dump(mode="json") if policy.has_adapter else None,
+            "adapter": adapter_role,
         })
         _write_json(tmp / "extra.json", extra or {})
-        _write_json(tmp / "manifest.json", {"format": FORMAT, "files": list(FILES)})
+        if config is not None:
+            config.save(tmp)
+        write_card(tmp)
+        files = sorted(p.name for p in tmp.iterdir())
+        _write_json(tmp / "manifest.json", {"format": FORMAT, "files": files})
         old = None
         if final.exists():
             old = final.parent / f".{final.name}.old-{os.getpid()}"
@@ -85,10 +145,18 @@ def read_extra(directory: str | Path) -> dict[str, Any]:
     return json.loads((Path(directory) / "extra.json").read_text())
 
 
+def _manifest_files(d: Path) -> list[str] | None:
+    try:
+        return list(json.loads((d / "manifest.json").read_text())["files"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def is_checkpoint(directory: str | Path) -> bool:
     """Whether `directory` holds a complete checkpoint (its manifest and every file)."""
     d = Path(directory)
-    return (d / "manifest.json").is_file() and all((d / f).exists() for f in FILES)
+    files = _manifest_files(d)
+    return files is not None and all((d / f).exists() for f in files)
 
 
 def _check_complete(d: Path) -> None:
@@ -96,23 +164,50 @@ def _check_complete(d: Path) -> None:
         raise CheckpointError(f"policy checkpoint {str(d)!r} does not exist")
     if not (d / "manifest.json").is_file():
         raise CheckpointError(f"policy checkpoint {str(d)!r} is incomplete (no manifest.json); re-create it")
-    missing = [f for f in FILES if not (d / f).exists()]
+    files = _manifest_files(d)
+    if files is None:
+        raise CheckpointError(f"policy checkpoint {str(d)!r}: unreadable manifest.json; re-create it")
+    missing = [f for f in files if not (d / f).exists()]
     if missing:
         raise CheckpointError(f"policy checkpoint {str(d)!r} is incomplete: missing {', '.join(missing)}")
 
 
-def load_policy(directory: str | Path, cfg: Any, device: str | torch.device = "cpu") -> VlaPolicy:
-    """Load a checkpoint written by `save_policy`; refuse one that does not match `cfg`."""
+def _load_into(module: torch.nn.Module, state: dict[str, torch.Tensor], d: Path, what: str) -> None:
+    result = module.load_state_dict(state, strict=False)
+    if result.missing_keys or result.unexpected_keys:
+        names = (result.missing_keys + result.unexpected_keys)[:3]
+        raise CheckpointError(f"policy checkpoint {str(d)!r}: {what} weights do not fit the model ({', '.join(names)} ...)")
+
+
+def _read_safetensors(path: Path, d: Path) -> dict[str, torch.Tensor]:
+    try:
+        return load_file(str(path))
+    except Exception as exc:  # safetensors raises its own error types for a damaged file
+        raise CheckpointError(f"policy checkpoint {str(d)!r}: {path.name} is unreadable ({exc})") from None
+
+
+def load_policy(directory: str | Path, cfg: Any = None, device: str | torch.device = "cpu") -> VlaPolicy:
+    """Load a checkpoint written by `save_policy`; refuse one that does not match `cfg`.
+
+    Without `cfg`, the config.yaml saved in the checkpoint is used (`recoverfly.load_policy`).
+    """
     d = Path(directory)
     _check_complete(d)
+    if cfg is None:
+        from recoverfly.config import load_config
+
+        if not (d / CONFIG_FILE).is_file():
+            raise CheckpointError(f"policy checkpoint {str(d)!r} has no {CONFIG_FILE}: pass the run's config")
+        cfg = load_config(str(d / CONFIG_FILE))
     try:
         meta = json.loads((d / "policy.json").read_text())
         saved_grammar = ActionGrammar.from_dict(json.loads((d / "grammar.json").read_text()))
-        backbone_cfg = json.loads((d / "backbone_config.json").read_text())
     except (ValueError, KeyError, TypeError) as exc:
         raise CheckpointError(f"policy checkpoint {str(d)!r}: unreadable metadata ({exc})") from None
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"policy checkpoint {str(d)!r}: format {meta.get('format')!r}, expected {FORMAT!r}")
+    fmt = meta.get("format")
+    if fmt not in (FORMAT, LEGACY_FORMAT):
+        raise CheckpointError(f"policy checkpoint {str(d)!r}: format {fmt!r}, expected {FORMAT!r}")
+    legacy = fmt == LEGACY_FORMAT
     wanted = ActionGrammar(cfg.sim.actions)
     if not saved_grammar.same_codec(wanted):
         raise CheckpointError(
@@ -131,24 +226,40 @@ def load_policy(directory: str | Path, cfg: Any, device: str | torch.device = "c
     if diff:
         k = diff[0]
         raise CheckpointError(f"policy checkpoint {str(d)!r}: policy.{k} = {then.get(k)} there, {now.get(k)} in this config")
-    tokenizer = load_tokenizer(d / "tokenizer")
+    tokenizer = load_tokenizer(d / "tokenizer" if legacy else d)
     grammar = bind_grammar(saved_grammar, tokenizer, cfg.policy.action_tokens)
     if grammar.token_ids != saved_grammar.token_ids:
         raise CheckpointError(f"policy checkpoint {str(d)!r}: tokenizer ids do not match grammar.json")
-    model_type = backbone_cfg.pop("model_type", "llama")
-    lm_config = AutoConfig.for_model(model_type, **backbone_cfg)
+    if legacy:
+        backbone_cfg = json.loads((d / "backbone_config.json").read_text())
+        lm_config = AutoConfig.for_model(backbone_cfg.pop("model_type", "llama"), **backbone_cfg)
+    else:
+        lm_config = AutoConfig.from_pretrained(str(d), local_files_only=True)
     lm_config._attn_implementation = cfg.policy.attn_implementation
+    # Built from config (random init, then overwritten) as in training, so the global RNG moves
+    # the same way whatever the layout: a LoRA enabled after loading starts from the same draw.
     vlm = is_vlm_config(lm_config)
     backbone = vlm_from_config(lm_config) if vlm else AutoModelForCausalLM.from_config(lm_config)
     processor = load_image_processor(d / IMAGE_PROCESSOR_DIR) if vlm and (d / IMAGE_PROCESSOR_DIR).is_dir() else None
     dtype = cfg.run.dtype
     policy = VlaPolicy(cfg.policy, tokenizer, grammar, backbone=backbone.to(torch_dtype(dtype)), image_processor=processor,
                        dtype=dtype)
-    if meta.get("lora") is not None:
+    if legacy:
+        if meta.get("lora") is not None:
+            enable_lora(policy, LoraConfig.model_validate(meta["lora"]))
+        _load_into(policy, _read_safetensors(d / "model.safetensors", d), d, "policy")
+        return policy.to(device)
+    _load_into(policy.backbone, _read_safetensors(d / "model.safetensors", d), d, "language-model")
+    for attr, name in PARTS.items():
+        if getattr(policy, attr) is not None:
+            _load_into(getattr(policy, attr), _read_safetensors(d / name, d), d, attr)
+    if meta.get("lora") is not None:  # a live adapter: the policy computes base + adapter, unmerged
+        from peft import set_peft_model_state_dict
+
         enable_lora(policy, LoraConfig.model_validate(meta["lora"]))
-    state = load_file(str(d / "model.safetensors"))
-    result = policy.load_state_dict(state, strict=False)
-    if result.missing_keys or result.unexpected_keys:
-        names = (result.missing_keys + result.unexpected_keys)[:3]
-        raise CheckpointError(f"policy checkpoint {str(d)!r}: weights do not fit the model ({', '.join(names)} ...)")
+        adapter = _read_safetensors(d / ADAPTER_DIR / "adapter_model.safetensors", d)
+        result = set_peft_model_state_dict(policy.peft_model, adapter)
+        if result.unexpected_keys or len(adapter) != len(policy.adapter_parameters()):
+            raise CheckpointError(f"policy checkpoint {str(d)!r}: adapter weights do not fit the model "
+                                  f"({len(adapter)} tensors for {len(policy.adapter_parameters())} LoRA parameters)")
     return policy.to(device)

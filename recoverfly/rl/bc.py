@@ -231,7 +231,7 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
             loop.save_state({"epoch": epoch + 1, "gen": gen.get_state(), "meta": meta})
     if policy.has_adapter:
         merge_lora(policy)
-    save_policy(policy, out / POLICY_DIR, extra={"stage": 0})
+    save_policy(policy, out / POLICY_DIR, extra={"stage": 0}, config=cfg)
     mark_pretrained(out, meta)
     return out
 

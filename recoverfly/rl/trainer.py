@@ -147,7 +147,6 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     """Train one stage; returns the stage directory (holding `policy/`, log.jsonl, replay_pool.json)."""
     from recoverfly.data.prepare import load_dataset
     from recoverfly.policy.checkpoint import load_policy, save_policy
-    from recoverfly.policy.model import merge_lora
     from recoverfly.rl.optim import split_params
     from recoverfly.rl.ppo import planned_optimizer_steps, ppo_update, rank_batches
     from recoverfly.rl.replay import FailurePool
@@ -255,7 +254,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
                                      "collector": collector.state_dict()})
                 if dist.is_main:  # evaluable while the stage runs or after a kill; the state below resumes
                     save_policy(policy, out / CHECKPOINT_DIR, extra={"stage": stage, "epoch": epoch + 1,
-                                                                     "init": str(start)})
+                                                                     "init": str(start)}, config=cfg)
                 loop.save_state({"epoch": epoch + 1, "meta": meta, "pool": pool.to_json(), "ranks": ranks})
                 bars.advance(bar, info=f"SR {100 * record[K.SUCCESS_RATE]:.0f}%  return {record[K.MEAN_RETURN]:+.2f}  "
                                        f"kl_ref {record[K.KL_REF]:.4f}  pool {pool.counts()}")
@@ -268,7 +267,9 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
     _check_ranks_agree(dist, policy, pool)
     if dist.is_main:
         pool.save(out / POOL_FILE)
-        save_policy(merge_lora(policy), out / POLICY_DIR, extra={"stage": stage, "init": str(start)})
+        # The adapter is kept unmerged (a peft adapter over `start`) and merged into the saved policy:
+        # stage 2 starts from, and is anchored to, this merged policy, as evaluation reads it.
+        save_policy(policy, out / POLICY_DIR, extra={"stage": stage, "init": str(start)}, config=cfg, merge_over=start)
         finish_meta(out, meta)
         shutil.rmtree(out / CHECKPOINT_DIR, ignore_errors=True)  # superseded by policy/
     dist.barrier()

@@ -31,9 +31,12 @@ def sets(overrides) -> list[str]:
 
 
 def weights(policy_dir: Path) -> dict[str, torch.Tensor]:
+    """Every tensor of a policy directory (the LM, the vision encoder, the value head) under
+    VlaPolicy's state_dict names."""
     from safetensors.torch import load_file
 
-    return load_file(str(Path(policy_dir) / "model.safetensors"))
+    return {f"{attr}.{k}": v for attr, name in (("backbone", "model"), ("vision", "vision"), ("value_head", "value_head"))
+            for k, v in load_file(str(Path(policy_dir) / f"{name}.safetensors")).items()}
 
 
 # -- a. train-stage1 / train-stage2 ----------------------------------------------------

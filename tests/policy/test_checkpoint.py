@@ -17,9 +17,10 @@ def test_round_trip_identical_actions(policy, cfg, tmp_path):
     inputs = build_inputs(policy, make_obs(6, seed=1))
     before = act(policy, inputs, greedy=True)
     path = save_policy(policy, tmp_path / "init", extra={"stage": "bc", "update": 3})
-    assert sorted(p.name for p in path.iterdir()) == sorted(
-        ["model.safetensors", "backbone_config.json", "tokenizer", "grammar.json", "policy.json", "extra.json", "manifest.json"]
-    )
+    names = {p.name for p in path.iterdir()}
+    assert {"config.json", "model.safetensors", "generation_config.json", "tokenizer.json", "vision.safetensors",
+            "value_head.safetensors", "grammar.json", "policy.json", "extra.json", "README.md", "manifest.json"} <= names
+    assert "adapter" not in names  # no adapter: nothing to save
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp dirs left
     back = load_policy(path, cfg)
     after = act(back, build_inputs(back, make_obs(6, seed=1)), greedy=True)
