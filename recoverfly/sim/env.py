@@ -16,7 +16,6 @@ from typing import Any, Callable
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.envs.registration import register, registry
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EpisodeRecord, ObjectRecord
@@ -28,7 +27,7 @@ from recoverfly.sim.reward import reward_terms
 from recoverfly.sim.scene_spec import ObjectSpec, SceneSpec
 from recoverfly.sim.world import World
 
-ENV_ID = "recoverfly/UavVln-v0"
+ENV_ID = "recoverfly/UavVln-v0"  # registered by `import recoverfly` (recoverfly/__init__.py, sim/gym_env.py)
 
 SceneLookup = Callable[[str, Any], SceneSpec]
 ObjectBuilder = Callable[[ObjectRecord], ObjectSpec]
@@ -193,6 +192,3 @@ class UavVlnEnv(gym.Env):
             "reward_terms": terms,
         }
 
-
-if ENV_ID not in registry:
-    register(id=ENV_ID, entry_point="recoverfly.sim.env:UavVlnEnv")
