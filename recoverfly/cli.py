@@ -215,12 +215,28 @@ def evaluate_cmd(
     seeds: Optional[str] = typer.Option(None, "--seeds", help="comma-separated evaluation seeds, e.g. 1,42,12345"),
     out: Optional[Path] = typer.Option(None, "--out", help="output directory (default RUN_DIR/eval/<policy>)"),
     as_json: bool = typer.Option(False, "--json", help="print metrics.json to stdout instead of a table"),
+    record: int = typer.Option(0, "--record", metavar="N", help="also write the first N episodes of each split "
+                                                                "as videos (OUT/videos/), front camera + map"),
+    record_format: str = typer.Option("gif", "--record-format", metavar="[gif|mp4]",
+                                      help="video format of --record (mp4 needs imageio-ffmpeg)"),
 ) -> None:
     """Closed-loop evaluation: NE, SR, OSR, SPL on Full / Easy / Hard, mean and std over seeds."""
     from recoverfly.eval.evaluate import evaluate
 
     cfg = _load(config, set_, {"eval.split": split, "eval.seeds": _seeds(seeds)})
-    result = evaluate(cfg, policy=policy, out=out, show=not as_json, progress=not as_json)
+    agent = None
+    if record:
+        from recoverfly.eval.agents import make_agent
+        from recoverfly.eval.record import check_format
+
+        check_format(record_format)  # before a long evaluation, not after it
+        agent = make_agent(cfg, policy)
+    result = evaluate(cfg, policy=policy, out=out, show=not as_json, progress=not as_json, agent=agent)
+    if record:
+        from recoverfly.eval.record import record_episodes
+
+        for path in record_episodes(cfg, agent, result.out_dir, record, record_format):
+            typer.echo(f"recorded: {path}", err=as_json)  # stdout holds only the JSON with --json
     if as_json:
         typer.echo(json.dumps(result.metrics, indent=2))
 

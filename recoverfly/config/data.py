@@ -80,6 +80,9 @@ class EvalConfig(Section):
         "traveluav", description="'traveluav': the last events.away_steps distances (the start's included) never "
                                  "decrease, hovering too: recorded as a collision; 'paper': the distance grows "
                                  "events.away_steps steps in a row: the away event")
+    save_trajectories: bool = Field(
+        False, description='keep each episode\'s positions in episodes.jsonl: "trajectory": [[x, y, z], ...], '
+                           "the start then one per step (the report's qualitative-trajectory figure)")
     greedy: bool = True
     temperature: float = Field(1.0, gt=0)
     num_envs: int = Field(8, ge=1, description="episodes stepped together (batched policy)")

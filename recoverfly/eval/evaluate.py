@@ -131,6 +131,9 @@ def evaluate(
             "policy_config": getattr(agent, "fingerprint", None),
             "data": cfg.section_hash("data"),
             "protocol": protocol_hash(cfg),
+            # results without trajectories cannot serve a run that wants them (the key only when on,
+            # so evaluations made before the option keep their meta)
+            **({"trajectories": True} if cfg.eval.save_trajectories else {}),
         },
     )
 

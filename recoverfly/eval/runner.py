@@ -18,6 +18,13 @@ from recoverfly.eval.agents import Agent
 from recoverfly.sim.events import EpisodeRules
 
 Job = tuple[EpisodeRecord, int]  # (episode, evaluation seed)
+# watch(job, observation, path so far, done): after every reset and step of a slot; `path` is
+# the start then one position per step (a new list when the job starts or restarts)
+Watch = Callable[[Job, dict, list, bool], None]
+
+
+def _xyz(position) -> list[float]:
+    return [round(float(v), 3) for v in position]
 
 
 def episode_rules(cfg: RecoverflyConfig) -> EpisodeRules:
@@ -71,8 +78,12 @@ def run_jobs(
     num_envs: int | None = None,
     num_workers: int | None = None,
     env_factory: Callable | None = None,
+    watch: Watch | None = None,
 ) -> int:
-    """Play every job to its end; returns the number of episodes played."""
+    """Play every job to its end; returns the number of episodes played.
+
+    With `eval.save_trajectories` each result line holds `"trajectory": [[x, y, z], ...]`: the
+    (jittered) start position, then the position after every step."""
     from recoverfly.sim.vector import VectorEnv
 
     queue: deque[Job] = deque(jobs)
@@ -80,16 +91,21 @@ def run_jobs(
         return 0
     n = min(num_envs or cfg.eval.num_envs, len(queue))
     current: dict[int, Job | None] = {}
+    paths: dict[int, list] = {}
     jitter = cfg.eval.start_jitter_m
+    save_paths = cfg.eval.save_trajectories
+
+    def start(slot: int, job: Job) -> EpisodeRecord:
+        episode = jitter_start(job[0], job[1], jitter)
+        agent.begin(slot, episode, job[1])
+        s = episode.start
+        paths[slot] = [_xyz((s.x, s.y, s.z))]
+        return episode
 
     def source(slot: int) -> EpisodeRecord | None:
         job = queue.popleft() if queue else None
         current[slot] = job
-        if job is None:
-            return None
-        episode = jitter_start(job[0], job[1], jitter)
-        agent.begin(slot, episode, job[1])
-        return episode
+        return None if job is None else start(slot, job)
 
     factory = env_factory or VectorEnv
     played = 0
@@ -98,6 +114,10 @@ def run_jobs(
     with venv:
         finished: dict[int, Job | None] = {}
         observations = venv.reset()
+        if watch is not None:
+            for slot, obs in enumerate(observations):
+                if obs is not None:
+                    watch(current[slot], obs, paths[slot], False)
         while any(obs is not None for obs in observations):
             slots = [i for i, obs in enumerate(observations) if obs is not None]
             acts = agent.act(slots, [observations[i] for i in slots])
@@ -105,14 +125,26 @@ def run_jobs(
             for slot, action in zip(slots, acts):
                 actions[slot] = action
             finished = {slot: current.get(slot) for slot in slots}
+            flying = {slot: paths[slot] for slot in slots}  # an auto-reset gives the slot a new list
             observations, _, _, _, infos = venv.step(actions)
             for slot in slots:
                 info = infos[slot]
                 if "episode" in info:  # recorded first: a worker may die during the auto-reset
-                    on_result(result_line(finished[slot], info["episode"], info["final_info"]))
+                    path = flying[slot]
+                    path.append(_xyz(info["final_info"]["position"]))
+                    line = result_line(finished[slot], info["episode"], info["final_info"])
+                    if save_paths:
+                        line["trajectory"] = path
+                    if watch is not None:
+                        watch(finished[slot], info["final_observation"], path, True)
+                    on_result(line)
                     played += 1
                 if info.get("restarted"):  # the slot's current episode starts over
                     job = current[slot]
                     if job is not None:
-                        agent.begin(slot, jitter_start(job[0], job[1], jitter), job[1])
+                        start(slot, job)
+                elif "episode" not in info:
+                    paths[slot].append(_xyz(info["position"]))
+                if watch is not None and observations[slot] is not None:
+                    watch(current[slot], observations[slot], paths[slot], False)
     return played
