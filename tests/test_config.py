@@ -56,6 +56,8 @@ def test_overrides_are_typed():
         (["data.distractor_radius_m=[5,30]"], "data.distractor_radius_m must start beyond events.success_radius"),
         (["ppo.minibatch=8"], "'ppo.minibatch' was removed; use ppo.global_batch"),
         (["ppo.micro_batch=64"], "ppo.micro_batch (64) must not exceed ppo.global_batch"),
+        (["data.route_max_m=200"], "data: route_max_m (200.0) must exceed easy_threshold_m (250.0)"),  # no hard route
+        (["data.route_min_m=260"], "data: route_min_m (260.0) must not exceed easy_threshold_m"),  # no easy route
     ],
 )
 def test_bad_overrides_name_key_and_value(override, expected):

@@ -241,6 +241,8 @@ def _format_error(exc: ValidationError, raw: dict[str, Any], source: str) -> str
         return f"{source}: unknown key {loc!r}{hint}; allowed: {', '.join(allowed)}"
     if not loc:  # a rule across sections: the message names the keys
         return f"{source}: {err['msg'].removeprefix('Value error, ')}"
+    if err["type"] == "value_error" and isinstance(err.get("input"), dict):  # a rule across a section's keys
+        return f"{source}: {loc}: {err['msg'].removeprefix('Value error, ')}"
     value = err.get("input")
     return f"{source}: {loc} = {value!r} is not allowed: {err['msg']}"
 

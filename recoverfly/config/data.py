@@ -49,6 +49,12 @@ class DataConfig(Section):
     def _routes(self) -> "DataConfig":
         if self.route_min_m >= self.route_max_m:
             raise ValueError("route_min_m must be below route_max_m")
+        if any(f < 1 for f in self.easy_fraction) and self.route_max_m <= self.easy_threshold_m:
+            raise ValueError(f"route_max_m ({self.route_max_m}) must exceed easy_threshold_m ({self.easy_threshold_m}): "
+                             "hard episodes are longer than the threshold (or set every easy_fraction to 1)")
+        if any(f > 0 for f in self.easy_fraction) and self.route_min_m > self.easy_threshold_m:
+            raise ValueError(f"route_min_m ({self.route_min_m}) must not exceed easy_threshold_m ({self.easy_threshold_m}): "
+                             "easy episodes are at most the threshold long")
         for name in ("cruise_altitude_m", "land_altitude_m", "land_offset_m", "distractors", "distractor_radius_m"):
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:

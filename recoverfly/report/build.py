@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
+import yaml
 from rich.text import Text
 
 from recoverfly.errors import DataError, MissingPrerequisite, UserError
@@ -390,7 +391,7 @@ def _targets(run_dir: Path) -> dict[str, tuple[float, float]]:
 
     out = {}
     for split_file in EVAL_SPLITS.values():
-        path = Path(run_dir) / "data" / f"{split_file}.jsonl"
+        path = _dataset_dir(Path(run_dir)) / f"{split_file}.jsonl"
         if path.is_file():
             out.update({e.id: (e.target.position[0], e.target.position[1]) for e in read_episodes(path)})
     return out
@@ -439,6 +440,16 @@ def trajectory_figure(run_dir: Path, fig_dir: Path, section: Section) -> None:
                                                        (POLICY_LABELS["init"], POLICY_LABELS["final"])))
 
 
+def _dataset_dir(run_dir: Path) -> Path:
+    """The run's dataset: `data.dir` of the config.yaml the run saved (the run directory's, else
+    its init's or a stage's), else RUN/data."""
+    for d in (run_dir, *(run_dir / s for s in ("init", *STAGES))):
+        if (d / "config.yaml").is_file():
+            data_dir = ((yaml.safe_load((d / "config.yaml").read_text()) or {}).get("data") or {}).get("dir")
+            return Path(data_dir) if data_dir else run_dir / "data"
+    return run_dir / "data"
+
+
 def training_figures(run_dir: Path, fig_dir: Path, rare_threshold: int | None = None) -> Section:
     """Learning curves, Figures 6, 7 and 9 from a run dir's stage logs (Figures 6 and 7 of its
     first training seed), replay pool and dataset manifest, and the trajectory figure; the
@@ -451,7 +462,7 @@ def training_figures(run_dir: Path, fig_dir: Path, rare_threshold: int | None = 
         section.notes.append(f"failure events and replay pool: training seed {first_seed}")
     _replay_figures(first_dir, fig_dir, section)
     trajectory_figure(run_dir, fig_dir, section)
-    manifest = run_dir / "data" / "manifest.json"
+    manifest = _dataset_dir(run_dir) / "manifest.json"
     if manifest.is_file():
         try:
             section.figures.append(figures.scene_distribution_figure(

@@ -182,3 +182,21 @@ def test_seed_on_part_of_the_split_is_named_not_averaged(tmp_path):
     assert "RecoverFly — incomplete seed 42 (1 of 4 episodes) left out of the mean" in md
     final = next(l for l in md.splitlines() if l.startswith("| RecoverFly |")).split(" | ")
     assert final[2].startswith("**50.00** [")  # seeds 1 and 12345; with seed 42's 100% it would be 66.67
+
+
+def test_scene_distribution_follows_the_runs_data_dir(tmp_path, run_dir):
+    """A run made with `data.dir` elsewhere: the report reads the dataset that the run's saved
+    config.yaml names (the pipeline and every command save it), not RUN/data."""
+    import yaml
+
+    elsewhere = tmp_path / "shared-data"
+    (run_dir / "data").rename(elsewhere)
+    (run_dir / "init").mkdir()
+    (run_dir / "init" / "config.yaml").write_text(yaml.safe_dump({"data": {"dir": str(elsewhere)}}))
+    out = tmp_path / "report"
+    report("all", [run_dir], out)
+    text = (out / "report.md").read_text()
+    assert "](figures/scene_distribution.png)" in text and "missing:" not in text.split("Training")[-1]
+    (run_dir / "init" / "config.yaml").write_text(yaml.safe_dump({"data": {"dir": str(tmp_path / "nowhere")}}))
+    report("all", [run_dir], tmp_path / "report2")
+    assert f"missing: {tmp_path / 'nowhere' / 'manifest.json'}" in (tmp_path / "report2" / "report.md").read_text()
