@@ -12,15 +12,18 @@ import tempfile
 from pathlib import Path
 
 
-def write_text(path: Path, text: str) -> None:
+def write_text(path: Path, text: str, if_changed: bool = False) -> None:
+    """`if_changed`: leave a file that already holds `text` alone (its mtime says when it changed)."""
     path = Path(path)
+    if if_changed and path.is_file() and path.read_text() == text:
+        return
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
 
 
-def write_json(path: Path, data) -> None:
-    write_text(path, json.dumps(data, indent=2, sort_keys=True))
+def write_json(path: Path, data, if_changed: bool = False) -> None:
+    write_text(path, json.dumps(data, indent=2, sort_keys=True), if_changed)
 
 
 def current_umask() -> int:

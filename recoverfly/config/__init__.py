@@ -105,9 +105,7 @@ class RecoverflyConfig(Section):
 
         path = Path(directory) / CONFIG_FILE
         path.parent.mkdir(parents=True, exist_ok=True)
-        text = self.to_yaml()
-        if not path.is_file() or path.read_text() != text:  # an up-to-date output stays untouched
-            write_text(path, text)
+        write_text(path, self.to_yaml(), if_changed=True)  # a re-run that changes nothing touches nothing
         return path
 
     def section_hash(self, *sections: str) -> str:

@@ -120,11 +120,11 @@ def card_text(directory: Path) -> str:
 
 def write_card(directory: str | Path) -> Path:
     path = Path(directory) / CARD_FILE
-    write_text(path, card_text(Path(directory)))
+    write_text(path, card_text(Path(directory)), if_changed=True)
     return path
 
 
 def add_evaluation(directory: str | Path, metrics: dict) -> Path:
     """Keep an evaluation's metrics in the policy directory and show them in its card."""
-    write_json(Path(directory) / METRICS_FILE, metrics)
+    write_json(Path(directory) / METRICS_FILE, metrics, if_changed=True)
     return write_card(directory)
