@@ -3,7 +3,7 @@
 One frame is `[front RGB | map]`, both `size` px square. The map shows the buildings and thin
 obstacles (darker = taller), the reference path (thin blue), the flown path so far (orange, with
 the drone and its heading), the target (red ring of the success radius) and the distractors
-(purple). It is used by `render_mode="rgb_array"` and by `evaluate --record`.
+(purple), and the step number. It is used by `render_mode="rgb_array"` and by `evaluate --record`.
 """
 
 from __future__ import annotations
@@ -74,6 +74,7 @@ def top_down_map(scene: SceneSpec, flown: Sequence[Point], target: Point, distra
         draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=FLOWN)
         if yaw is not None:
             draw.line([(x, y), (x + 9 * math.cos(yaw), y - 9 * math.sin(yaw))], fill=(0, 0, 0), width=2)
+        draw.text((4, 4), f"step {len(flown) - 1}", fill=(0, 0, 0))  # also keeps a blocked step's frame distinct
     return np.asarray(img, dtype=np.uint8)
 
 
