@@ -41,13 +41,13 @@ def test_version_and_python_m():
 
 
 @pytest.mark.parametrize("command, choices", [
-    (["evaluate"], ["seen|unseen-map", "expert|random|fixed|DIR", "default|paper|tiny"]),
+    (["evaluate"], ["seen|unseen-map", "expert|random|fixed|DIR", "default|paper", "tiny|PATH]"]),
     (["train"], ["[1|2]"]),
     (["study"], ["ablations|sampling|ppo"]),
     (["report"], ["main|ablations|sampling|replay|ppo|all"]),
 ])
 def test_help_lists_the_choices(command, choices):
-    res = runner.invoke(app, [*command, "--help"], env={"COLUMNS": "200"})
+    res = runner.invoke(app, [*command, "--help"], env={"COLUMNS": "250", "TERMINAL_WIDTH": "250"})
     assert res.exit_code == 0
     for choice in choices:
         assert choice in res.stdout, (choice, res.stdout)
