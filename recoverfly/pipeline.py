@@ -38,7 +38,7 @@ def evaluate_fresh(cfg: RecoverflyConfig, policy: str, out: Path) -> dict:
 def add_to_card(stage_dir: Path, metrics: dict) -> None:
     """The policy's model card (and its metrics.json) shows this evaluation."""
     from recoverfly.policy.card import add_evaluation
-    from recoverfly.rl.trainer import resolve_checkpoint
+    from recoverfly.rl.run_dir import resolve_checkpoint
 
     add_evaluation(resolve_checkpoint(stage_dir, "recoverfly pipeline"), metrics)
 
