@@ -6,17 +6,19 @@ with like on whatever machine runs them.
 
 from __future__ import annotations
 
+import tempfile
 import time
+from pathlib import Path
 
 from rich.console import Console
 
 from recoverfly.config import RecoverflyConfig
+from recoverfly.errors import UserError
 
 
 def _dataset_episodes(cfg: RecoverflyConfig, split: str = "train", limit: int = 64):
     """Episodes of the prepared dataset, or None (benchmarks then use a synthetic city)."""
     from recoverfly.data.prepare import load_dataset
-    from recoverfly.errors import UserError
 
     try:
         return load_dataset(cfg).split(split)[:limit]
@@ -88,12 +90,18 @@ class _BackwardOnly:
         return {}
 
 
+def time_shares(env_s: float, policy_s: float, rollout_s: float, update_s: float) -> dict[str, float]:
+    """Shares of the epoch's wall time (rollout + update): the env and the policy's inference
+    (both inside the rollout), the update, and the rest of the rollout (the collector itself)."""
+    total = rollout_s + update_s
+    return {"share_env": env_s / total, "share_policy_inference": policy_s / total, "share_update": update_s / total,
+            "share_other": max(0.0, rollout_s - env_s - policy_s) / total}
+
+
 def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: int = 2) -> dict:
     """Rollout env-steps/s with the policy in the loop, PPO update tokens/s, time shares, the
     update's FLOP/s against the matmul peak, FLOPs per transition and peak memory."""
     import copy
-    import tempfile
-    from pathlib import Path
 
     import torch
 
@@ -157,15 +165,11 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     flops_per_transition = flops / max(1, len(rollout))
     peaks = _peaks(policy)
     rss = peak_rss_mib()
-    total = roll_s + update_s
     achieved = flops_per_transition * steps / update_s
     result = {
         "rollout_env_steps_per_s": steps / roll_s,
         "update_tokens_per_s": tokens / update_s,
-        "share_env": collector.timings["env_s"] / total,
-        "share_policy_inference": collector.timings["policy_s"] / total,
-        "share_update": update_s / total,
-        "share_other": max(0.0, 1 - (collector.timings["env_s"] + collector.timings["policy_s"] + update_s) / total),
+        **time_shares(collector.timings["env_s"], collector.timings["policy_s"], roll_s, update_s),
         "transitions": steps,
         "step_name": "PPO update",
         "item": "transition",
@@ -194,8 +198,6 @@ def bench_pretrain(cfg: RecoverflyConfig, console: Console | None = None, episod
     (in `run.num_workers` env workers) and one epoch of BC steps, with the BC step's FLOP/s
     against the matmul peak, FLOPs per sample, the time shares and peak memory."""
     import copy
-    import tempfile
-    from pathlib import Path
 
     import numpy as np
     import torch

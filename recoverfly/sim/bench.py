@@ -24,6 +24,8 @@ the envs' varying costs.
 
 from __future__ import annotations
 
+import functools
+import multiprocessing as mp
 import time
 from typing import Sequence
 
@@ -31,6 +33,9 @@ import numpy as np
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EpisodeRecord
+from recoverfly.sim.env import UavVlnEnv
+from recoverfly.sim.testing import city_episodes, fixture_object, fixture_scene
+from recoverfly.sim.vector import EnvFactory, VectorEnv
 
 STEP_TARGET = 1.25
 SCALING_TARGET = 1.7
@@ -56,10 +61,8 @@ def _cycle(episodes: Sequence[EpisodeRecord]):
 class _OneEnv:
     """One env stepped with random commands, timed in turns, with the bare render of its poses."""
 
-    def __init__(self, cfg, episodes, scene_lookup, object_builder):
-        from recoverfly.sim.env import UavVlnEnv
-
-        self.env = UavVlnEnv(cfg, scene_lookup, object_builder)
+    def __init__(self, env_factory: EnvFactory, episodes):
+        self.env = env_factory()
         self.rng = np.random.default_rng(0)
         self.source = _cycle(episodes)
         self._reset()
@@ -103,11 +106,9 @@ class _OneEnv:
 class _Vector:
     """A VectorEnv stepped with random commands, timed in turns (its workers idle in between)."""
 
-    def __init__(self, cfg, episodes, scene_lookup, object_builder, num_workers: int, num_envs: int):
-        from recoverfly.sim.vector import VectorEnv
-
+    def __init__(self, cfg, env_factory: EnvFactory, episodes, num_workers: int, num_envs: int):
         self.rng = np.random.default_rng(1)
-        self.vec = VectorEnv(cfg, num_envs, num_workers, _cycle(episodes), scene_lookup, object_builder)
+        self.vec = VectorEnv(cfg, num_envs, num_workers, _cycle(episodes), env_factory=env_factory)
         self.vec.reset()
         for _ in range(10):
             self._step()
@@ -140,22 +141,19 @@ def _interleaved(runners, seconds: float, rounds: int = 5) -> None:
             runner.run(seconds / rounds)
 
 
-def _independent_worker(cfg, episodes, seconds, scene_lookup, object_builder, barrier, results) -> None:
-    one = _OneEnv(cfg, episodes, scene_lookup, object_builder)
+def _independent_worker(env_factory: EnvFactory, episodes, seconds, barrier, results) -> None:
+    one = _OneEnv(env_factory, episodes)
     barrier.wait()  # all processes step at the same time
     one.run(seconds)
     results.put(one.steps / one.elapsed)
     one.close()
 
 
-def _bench_independent(cfg, episodes, seconds, scene_lookup, object_builder, processes: int) -> float:
+def _bench_independent(env_factory: EnvFactory, episodes, seconds, processes: int) -> float:
     """Summed steps/s of `processes` independent single-env processes running at once."""
-    import multiprocessing as mp
-
     ctx = mp.get_context("spawn")
     barrier, results = ctx.Barrier(processes), ctx.Queue()
-    procs = [ctx.Process(target=_independent_worker,
-                         args=(cfg, episodes, seconds, scene_lookup, object_builder, barrier, results))
+    procs = [ctx.Process(target=_independent_worker, args=(env_factory, episodes, seconds, barrier, results))
              for _ in range(processes)]
     for p in procs:
         p.start()
@@ -165,11 +163,9 @@ def _bench_independent(cfg, episodes, seconds, scene_lookup, object_builder, pro
     return float(sum(rates))
 
 
-def _bench_clients_render(cfg, episodes, clients: int, seconds: float, scene_lookup, object_builder) -> float:
+def _bench_clients_render(env_factory: EnvFactory, episodes, clients: int, seconds: float) -> float:
     """Bare render of one pose on `clients` PyBullet clients in turn over the same on one client."""
-    from recoverfly.sim.env import UavVlnEnv
-
-    envs = [UavVlnEnv(cfg, scene_lookup, object_builder) for _ in range(clients)]
+    envs = [env_factory() for _ in range(clients)]
     try:
         for env in envs:
             env.reset(options={"episode": episodes[0]})
@@ -193,8 +189,6 @@ def _bench_clients_render(cfg, episodes, clients: int, seconds: float, scene_loo
 
 def _bench_lockstep(cfg, num_workers: int, num_envs: int, step_s: float, seconds: float) -> float:
     """Steps/s of the lockstep VectorEnv when every env step costs exactly `step_s` (no env)."""
-    from recoverfly.sim.vector import VectorEnv
-
     with VectorEnv(cfg, num_envs, num_workers, lambda _slot: None) as vec:
         vec.spin(0.0)
         rounds = 0
@@ -212,17 +206,18 @@ def bench_env(
     scene_lookup=None,
     object_builder=None,
     num_workers: int = 2,
+    backend_factory=None,
 ) -> dict[str, float]:
-    """Measure env throughput; without episodes, a synthetic 100-building city is used."""
+    """Measure env throughput; without episodes, a synthetic 100-building city is used.
+    `backend_factory` (default PyBullet's World) must offer `bare_render(pose)` too."""
     if not episodes:
-        from recoverfly.sim.testing import city_episodes, fixture_object, fixture_scene
-
         episodes = city_episodes(16)
         scene_lookup, object_builder = fixture_scene, fixture_object
+    env_factory = functools.partial(UavVlnEnv, cfg, scene_lookup, object_builder, backend_factory=backend_factory)
     num_envs = max(num_workers, cfg.eval.num_envs)  # as many slots as evaluation steps together
-    one = _OneEnv(cfg, episodes, scene_lookup, object_builder)
-    vector = _Vector(cfg, episodes, scene_lookup, object_builder, num_workers, num_envs)
-    inproc = _Vector(cfg, episodes, scene_lookup, object_builder, 0, num_envs)
+    one = _OneEnv(env_factory, episodes)
+    vector = _Vector(cfg, env_factory, episodes, num_workers, num_envs)
+    inproc = _Vector(cfg, env_factory, episodes, 0, num_envs)
     try:
         _interleaved([one, vector, inproc], seconds)
         busy = vector.busy_shares()
@@ -233,8 +228,8 @@ def bench_env(
     bare_s, ratio, renders_per_step = one.bare_s / one.renders, one.elapsed / one.bare_s, one.renders / one.steps
     vec_sps, inproc_sps = vector.steps / vector.elapsed, inproc.steps / inproc.elapsed
     share = -(-num_envs // num_workers)  # the slots of one worker
-    clients_render = _bench_clients_render(cfg, episodes, share, seconds, scene_lookup, object_builder)
-    ceiling = _bench_independent(cfg, episodes, seconds, scene_lookup, object_builder, num_workers)
+    clients_render = _bench_clients_render(env_factory, episodes, share, seconds)
+    ceiling = _bench_independent(env_factory, episodes, seconds, num_workers)
     lockstep = _bench_lockstep(cfg, num_workers, num_envs, step_s, seconds)
     return {
         "image_size": cfg.sim.image_size,

@@ -12,6 +12,7 @@ worker processes. Fixture scenes are named by id (`fixture_scene(scene_id)`):
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -109,12 +110,13 @@ class GeometryBackend:
     """A simulator backend (`sim/backend.py`) without PyBullet: collisions from the expert's
     conservative numpy geometry (`data/occupancy.py`), flat images (ground colour, sky above
     the horizon) and a depth image at the far plane. For tests: it flies the same kinematics,
-    events and reward as the PyBullet world, and counts its calls."""
+    events and reward as the PyBullet world, and counts its calls. `render_s` makes each render
+    (and each `bare_render`, the benchmark's reference) busy-wait that long: a known cost."""
 
     SKY = (150, 190, 235)
 
-    def __init__(self, scene: SceneSpec, sim_cfg: SimConfig):
-        self.scene, self.cfg = scene, sim_cfg
+    def __init__(self, scene: SceneSpec, sim_cfg: SimConfig, render_s: float = 0.0):
+        self.scene, self.cfg, self.render_s = scene, sim_cfg, render_s
         self.static = Geometry.from_scene(scene)
         self.geometry = self.static
         self.calls = {"place_objects": 0, "sweep": 0, "render": 0}
@@ -130,8 +132,14 @@ class GeometryBackend:
             return True
         return self.geometry.segment_hits(p0, p1, self.cfg.drone_radius)
 
+    def bare_render(self, pose: DronePose) -> None:
+        end = time.perf_counter() + self.render_s
+        while time.perf_counter() < end:
+            pass
+
     def render(self, pose: DronePose) -> dict[str, np.ndarray]:
         self.calls["render"] += 1
+        self.bare_render(pose)
         n = self.cfg.image_size
         ground = np.asarray([round(255 * c) for c in self.scene.ground_rgba[:3]], np.uint8)
         front = np.empty((n, n, 3), np.uint8)

@@ -89,8 +89,17 @@ def test_bench_train_prints_speeds_and_time_shares(tiny_run):
     assert steps and tokens and shares, out
     assert int(steps.group(1)) > 0 and int(steps.group(2)) == 2 and int(tokens.group(1)) > 0
     env, policy, update, other = (int(g) for g in shares.groups())
-    assert env > 0 and policy > 0 and update > 0 and other >= 0
+    assert env > 0 and policy > 0 and update > 0
     assert abs(env + policy + update + other - 100) <= 2  # four shares, each rounded to 1%
+
+
+def test_time_shares_split_the_epoch_wall_time():
+    """A rollout of 6 s (env 2 s, policy 3 s, 1 s the collector's own) and an update of 4 s."""
+    from recoverfly.bench import time_shares
+
+    assert time_shares(2.0, 3.0, 6.0, 4.0) == pytest.approx(
+        {"share_env": 0.2, "share_policy_inference": 0.3, "share_update": 0.4, "share_other": 0.1})
+    assert time_shares(2.0, 3.0, 4.5, 4.0)["share_other"] == 0.0  # timer overlap never goes negative
 
 
 # -- c + e. one stage-1 run watched from inside ----------------------------------------
