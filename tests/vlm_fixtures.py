@@ -14,7 +14,8 @@ import torch
 from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, trainers
 from transformers import LlamaConfig, PreTrainedTokenizerFast
 
-from recoverfly.policy.tokenizer import BOS, DIRECTION_PHRASES, EOS, PAD, UNK
+from recoverfly.policy.tokenizer import BOS, EOS, PAD, UNK
+from recoverfly.sim.prompt import DIRECTION_PHRASES
 
 IMAGE_SIZE = 32
 WORDS = (["fly", "and", "find", "the", "target", "is", "a", "action", ":", ".", "-"] + list(DIRECTION_PHRASES)

@@ -21,6 +21,8 @@ import numpy as np
 
 from recoverfly.config.sim import ActionRanges, EventsConfig, SimConfig
 from recoverfly.data.occupancy import Geometry, HeightMap, height_map
+from recoverfly.sim.bins import command_grids
+from recoverfly.sim.kinematics import DronePose, kinematic_step, wrap_angle
 from recoverfly.sim.objects import world_parts
 from recoverfly.sim.scene_spec import ObjectSpec, SceneSpec
 
@@ -28,33 +30,6 @@ Vec3 = tuple[float, float, float]
 Action = tuple[float, float, float, int]
 LAND: Action = (0.0, 0.0, 0.0, 1)
 _SQRT2 = math.sqrt(2.0)
-
-
-def wrap_angle(a: float) -> float:
-    """Wrap to [-pi, pi), the env's convention."""
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
-class BinGrid:
-    """One action dimension quantised like the policy: bin i decodes to lo + i/(n-1)*(hi-lo)."""
-
-    def __init__(self, lo: float, hi: float, n: int):
-        self.lo, self.hi, self.n = float(lo), float(hi), int(n)
-        self.step = (self.hi - self.lo) / (self.n - 1)
-
-    def value(self, i: int) -> float:
-        return self.lo + i / (self.n - 1) * (self.hi - self.lo)
-
-    def nearest(self, v: float) -> int:
-        return int(min(max(round((v - self.lo) / self.step), 0), self.n - 1))
-
-    def around(self, v: float) -> list[int]:
-        """The bins bracketing v (one or two), clipped to the range."""
-        f = (v - self.lo) / self.step
-        return sorted({int(min(max(math.floor(f), 0), self.n - 1)), int(min(max(math.ceil(f), 0), self.n - 1))})
-
-    def on_grid(self, v: float) -> bool:
-        return self.value(self.nearest(v)) == v
 
 
 @dataclass(frozen=True)
@@ -65,20 +40,15 @@ class ExpertPlan:
 
 
 def simulate(start: Sequence[float], actions: Sequence[Action]) -> list[tuple[float, float, float, float]]:
-    """The env's kinematics: yaw += dpsi (wrapped), then dx along the new heading and dz up.
-
-    Returns the poses (x, y, z, yaw) after every non-LAND action, the start pose first.
-    """
-    x, y, z, yaw = (float(v) for v in start)
-    out = [(x, y, z, yaw)]
+    """The poses (x, y, z, yaw) the env's kinematics reach after every non-LAND action, the
+    start pose first."""
+    pose = DronePose(*(float(v) for v in start))
+    out = [(pose.x, pose.y, pose.z, pose.yaw)]
     for dx, dz, dpsi, land in actions:
         if land:
             break
-        yaw = wrap_angle(yaw + dpsi)
-        x += dx * math.cos(yaw)
-        y += dx * math.sin(yaw)
-        z += dz
-        out.append((x, y, z, yaw))
+        pose = kinematic_step(pose, dx, dz, dpsi)
+        out.append((pose.x, pose.y, pose.z, pose.yaw))
     return out
 
 
@@ -99,9 +69,7 @@ class Expert:
         top = self.hmap.top
         top[:edge, :] = top[-edge:, :] = top[:, :edge] = top[:, -edge:] = math.inf
         acts: ActionRanges = sim.actions
-        self.fwd = BinGrid(*acts.forward, acts.n_bins)
-        self.vert = BinGrid(*acts.vertical, acts.n_bins)
-        self.yaw = BinGrid(*acts.yaw, acts.n_bins)
+        self.fwd, self.vert, self.yaw = command_grids(acts)
         self.max_dx = self.fwd.value(self.fwd.nearest(min(acts.forward[1], 5.0)))
         self.max_dz = min(abs(acts.vertical[0]), acts.vertical[1])
         nx, ny = self.hmap.top.shape
@@ -246,12 +214,13 @@ class Expert:
             want_yaw = math.atan2(cy - y, cx - x)
             want_dx = math.hypot(cx - x, cy - y)
             best = None
+            here = DronePose(x, y, z, yaw)
             for bi in self.yaw.around(wrap_angle(want_yaw - yaw)):
                 dpsi = self.yaw.value(bi)
-                h = wrap_angle(yaw + dpsi)
                 for fi in self.fwd.around(want_dx):
                     dx = self.fwd.value(fi)
-                    err = math.hypot(x + dx * math.cos(h) - cx, y + dx * math.sin(h) - cy)
+                    there = kinematic_step(here, dx, 0.0, dpsi)
+                    err = math.hypot(there.x - cx, there.y - cy)
                     if best is None or err < best[0]:
                         best = (err, dx, dpsi)
             _, dx, dpsi = best
@@ -259,10 +228,8 @@ class Expert:
             if z + dz < z_goal - 1e-9 and dz < 0:  # never dip below the allowed altitude
                 dz = self.vert.value(self.vert.nearest(max(z_goal - z, -self.max_dz)) + 1)
             actions.append((dx, dz, dpsi, 0))
-            yaw = wrap_angle(yaw + dpsi)
-            x += dx * math.cos(yaw)
-            y += dx * math.sin(yaw)
-            z += dz
+            there = kinematic_step(DronePose(x, y, z, yaw), dx, dz, dpsi)
+            x, y, z, yaw = there.x, there.y, there.z, there.yaw
             if dx == 0.0 and dist >= 0.3:
                 return None  # cannot progress on the bin grid
         else:

@@ -15,9 +15,10 @@ import numpy as np
 from recoverfly.config.data import DataConfig
 from recoverfly.config.sim import EventsConfig, SimConfig
 from recoverfly.data.episodes import EpisodeRecord, ObjectRecord, Pose, Split
-from recoverfly.data.expert import Expert, ExpertPlan, wrap_angle
+from recoverfly.data.expert import Expert, ExpertPlan
 from recoverfly.data.occupancy import Geometry
 from recoverfly.errors import ConfigError
+from recoverfly.sim.kinematics import wrap_angle
 from recoverfly.sim.objects import COLOURS, SIZES, build_object, world_parts
 from recoverfly.sim.scene_spec import Box, Cylinder, ObjectSpec, SceneSpec
 

@@ -1,8 +1,9 @@
 """The action grammar: one codec between continuous commands and action-token sequences.
 
 A step's action is `[forward bin] [vertical bin] [yaw bin] ([LAND]) EOS`. Each dimension is
-quantised into `n_bins` uniform bins over its `cfg.sim.actions` range: bin i decodes to
-`min + i / (n_bins - 1) * (max - min)`, encoding picks the nearest bin. The same object gives
+quantised on `sim/bins.py`'s grid (`n_bins` uniform bins over its `cfg.sim.actions` range, the
+expert's grid too): bin i decodes to `min + i / (n_bins - 1) * (max - min)`, encoding picks the
+nearest bin. The same object gives
 the per-position sets of allowed tokens (used to mask sampling, log-probs and `generate()`)
 and the decision mask the PPO trainer uses.
 
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 
 from recoverfly.config.sim import ActionRanges
+from recoverfly.sim.bins import command_grids
 
 K_MAX = 5  # forward, vertical, yaw, LAND|EOS, EOS-after-LAND
 DECISION_POSITIONS = (0, 1, 2, 3)
@@ -46,6 +48,7 @@ class ActionGrammar:
         self.n_bins = int(ranges.n_bins)
         self.lows = np.array([ranges.forward[0], ranges.vertical[0], ranges.yaw[0]], dtype=np.float64)
         self.highs = np.array([ranges.forward[1], ranges.vertical[1], ranges.yaw[1]], dtype=np.float64)
+        self.grids = command_grids(ranges)
         n_actions = 3 * self.n_bins + 2
         ids = list(range(n_actions)) if token_ids is None else [int(t) for t in token_ids]
         if len(ids) != n_actions or len(set(ids)) != n_actions:
@@ -103,15 +106,13 @@ class ActionGrammar:
         c = np.asarray(command, dtype=np.float64).reshape(3)
         if not np.all(np.isfinite(c)):
             raise ValueError(f"command must be finite, got {c.tolist()}")
-        c = np.clip(c, self.lows, self.highs)
-        frac = (c - self.lows) / (self.highs - self.lows)
-        bins = np.clip(np.rint(frac * (self.n_bins - 1)), 0, self.n_bins - 1).astype(int)
-        return int(bins[0]), int(bins[1]), int(bins[2])
+        f, v, y = (grid.nearest(float(x)) for grid, x in zip(self.grids, c))
+        return f, v, y
 
     def decode_bins(self, bins: Sequence[int]) -> np.ndarray:
         """Bin indices -> float32[3] command."""
-        b = np.asarray(bins, dtype=np.float64).reshape(3)
-        return (self.lows + b / (self.n_bins - 1) * (self.highs - self.lows)).astype(np.float32)
+        b = np.asarray(bins).reshape(3)
+        return np.array([grid.value(int(i)) for grid, i in zip(self.grids, b)], dtype=np.float64).astype(np.float32)
 
     def encode(self, command: Sequence[float], land: bool = False) -> list[int]:
         """Command (+ LAND flag) -> the full token sequence, EOS included."""

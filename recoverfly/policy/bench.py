@@ -18,7 +18,7 @@ import torch
 from recoverfly.policy.decode import act, eval_mode, generate_tokens, prefill
 from recoverfly.policy.inputs import build_inputs
 from recoverfly.policy.model import build_policy
-from recoverfly.policy.tokenizer import DIRECTION_PHRASES
+from recoverfly.sim.prompt import DIRECTION_PHRASES
 
 _DESCRIPTIONS = ("The target is a large red bus.", "The target is a small white car.", "The target is a tall green tree.")
 

@@ -20,10 +20,6 @@ from recoverfly.policy.actions import ActionGrammar
 PAD, BOS, EOS, UNK = "<pad>", "<s>", "</s>", "<unk>"
 SPECIAL_TOKENS = (PAD, BOS, EOS, UNK)
 ACTION_SUFFIX = "Action:"
-DIRECTION_PHRASES = (
-    "straight ahead", "forward-right", "to your right", "to your right rear",
-    "forward-left", "to your left", "to your left rear", "",
-)
 
 
 def build_tokenizer(texts: Iterable[str], grammar: ActionGrammar | None, vocab_size: int) -> PreTrainedTokenizerFast:

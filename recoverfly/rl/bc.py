@@ -24,15 +24,13 @@ from recoverfly.rl.optim import split_params
 from recoverfly.rl.rollout import POLICY_KEYS, policy_obs
 from recoverfly.rl.run_dir import POLICY_DIR, STATE_FILE, is_complete, mark_pretrained, pretrain_dir, pretrain_hash
 
-DIRECTION_PHRASES = ("straight ahead", "forward-right", "to your right", "to your right rear",
-                     "forward-left", "to your left", "to your left rear", "")
 
 
 def tokenizer_corpus(cfg: RecoverflyConfig, train_episodes) -> list[str]:
     """Prompt texts the tokenizer is trained on: train instructions, direction phrases, and the
     object catalogue's words (the world's vocabulary, as a pretrained LM would know it)."""
     from recoverfly.sim.objects import COLOURS, SIZES, TRAIN_CATEGORIES, UNSEEN_CATEGORIES
-    from recoverfly.sim.prompt import format_prompt
+    from recoverfly.sim.prompt import DIRECTION_PHRASES, format_prompt
 
     texts = [format_prompt(d, ep.instruction, cfg.prompt) for ep in train_episodes for d in DIRECTION_PHRASES[:1]]
     texts += [format_prompt(d, "", cfg.prompt) for d in DIRECTION_PHRASES]

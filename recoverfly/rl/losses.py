@@ -200,22 +200,7 @@ def exact_kl(log_p: torch.Tensor, log_ref: torch.Tensor, mask: torch.Tensor) -> 
     return masked_step_mean(per_entry.sum(dim=-1), mask)
 
 
-def masked_entropy(log_dist: torch.Tensor) -> torch.Tensor:
-    """Entropy ``-sum_a p_a log p_a`` over the support only, ``[B, K, A] -> [B, K]``.
 
-    Uniform over n valid entries gives ``log n``; masked entries add exactly 0. Average the
-    result with ``masked_step_mean(entropy, mask)`` for logging.
-    """
-    if log_dist.dim() != 3:
-        raise ValueError(f"log_dist must be [B, K, A], got {tuple(log_dist.shape)}")
-    dtype = torch.promote_types(log_dist.dtype, torch.float32)
-    ld = log_dist.to(dtype)
-    inside = support(ld)
-    safe = _safe(ld, inside)
-    return -torch.where(inside, safe.exp() * safe, torch.zeros((), dtype=dtype, device=ld.device)).sum(-1)
-
-
-# -- diagnostics -------------------------------------------------------------------------
 def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
     """``1 - Var[R - V] / Var[R]``: 1 is a perfect critic, 0 a constant one; NaN if Var[R] = 0."""
     _check_same("values", values, "returns", returns)

@@ -118,12 +118,10 @@ def update_pool(pool, outcomes) -> None:
 
 
 def make_sampler_for(cfg: RecoverflyConfig, name: str, train_episodes):
-    from recoverfly.rl.curriculum import make_sampler
+    from recoverfly.rl.curriculum import group_by_scene, make_sampler
 
-    by_scene: dict[str, list[str]] = {}
-    for ep in train_episodes:
-        by_scene.setdefault(ep.scene, []).append(ep.id)
-    return make_sampler(name, by_scene, quota=cfg.curriculum.quota, rare_threshold=cfg.curriculum.rare_threshold)
+    return make_sampler(name, group_by_scene(train_episodes), quota=cfg.curriculum.quota,
+                        rare_threshold=cfg.curriculum.rare_threshold)
 
 
 def prepare_finetune(policy, cfg: RecoverflyConfig) -> None:

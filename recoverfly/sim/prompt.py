@@ -1,8 +1,8 @@
 """AerialVLA's per-step text prompt: an 8-sector direction phrase plus the object description.
 
-The phrase comes from the body-frame bearing to the target (privileged). BENCHMARK.md states
-the bearing with right positive; in our convention positive yaw turns left, so right is the
-negative-yaw side.
+The phrase comes from the body-frame bearing to the target (privileged). The benchmark's
+sector table (the paper's prompt, after AerialVLA) states the bearing with right positive; in
+our convention positive yaw turns left, so right is the negative-yaw side.
 """
 
 from __future__ import annotations
@@ -15,6 +15,9 @@ from recoverfly.config.sim import PromptConfig
 PROMPT_CHARSET = string.ascii_letters + string.digits + string.punctuation + " "
 _ALLOWED = frozenset(PROMPT_CHARSET)
 HORIZONTAL_EPS_M = 0.5  # closer than this horizontally, the bearing is meaningless: no phrase
+# Every phrase `direction_phrase` can return, '' (no bearing) last: the tokenizer's corpus.
+DIRECTION_PHRASES = ("straight ahead", "forward-right", "to your right", "to your right rear",
+                     "forward-left", "to your left", "to your left rear", "")
 
 
 def bearing_right_deg(pose: tuple[float, float, float, float], target: tuple[float, float, float]) -> float | None:
@@ -29,7 +32,7 @@ def bearing_right_deg(pose: tuple[float, float, float, float], target: tuple[flo
 
 
 def direction_phrase(bearing_right: float | None) -> str:
-    """The 8-sector phrase of the BENCHMARK.md table ('' when the bearing is undefined)."""
+    """The 8-sector phrase of the benchmark's table ('' when the bearing is undefined)."""
     if bearing_right is None:
         return ""
     a = abs(bearing_right)

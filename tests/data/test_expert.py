@@ -7,7 +7,9 @@ import pytest
 
 from recoverfly.config.data import DataConfig
 from recoverfly.config.sim import EventsConfig, SimConfig
-from recoverfly.data.expert import LAND, BinGrid, Expert, simulate, wrap_angle
+from recoverfly.data.expert import LAND, Expert, simulate
+from recoverfly.sim.bins import BinGrid
+from recoverfly.sim.kinematics import wrap_angle
 from recoverfly.data.occupancy import Geometry, height_map
 from recoverfly.data.sampling import SceneSampler
 from recoverfly.sim.objects import TRAIN_CATEGORIES, build_object, world_parts

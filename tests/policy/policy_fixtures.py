@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from recoverfly.policy.tokenizer import DIRECTION_PHRASES
+from recoverfly.sim.prompt import DIRECTION_PHRASES
 
 DESCRIPTIONS = ["The target is a large red bus.", "The target is a small blue bench.", "The target is a tall green tree."]
 TEXTS = [f"Fly {d} and find the target. {x}" for d in DIRECTION_PHRASES for x in DESCRIPTIONS] + list(DIRECTION_PHRASES)

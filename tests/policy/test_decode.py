@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -18,6 +20,18 @@ def test_masked_log_probs_uniform_and_finite():
     torch.testing.assert_close(logp.exp().sum(-1), torch.ones(2))
     torch.testing.assert_close(masked_entropy(logp, allowed), torch.tensor([3.0, 2.0]).log())
     assert (logp.exp()[~allowed] == 0).all()
+
+
+def test_masked_entropy_over_the_allowed_entries_only():
+    valid = torch.tensor([[[True, True, True, False, False], [True, True, True, True, True]]])
+    ld = masked_log_probs(torch.zeros(1, 2, 5), valid, 1.0)
+    assert masked_entropy(ld, valid).tolist()[0] == pytest.approx([math.log(3), math.log(5)], rel=1e-6)
+    few = torch.tensor([[[True, True, True, False]]])
+    peaked = masked_log_probs(torch.tensor([[[0.0, 50.0, 0.0, 3.0]]]), few, 1.0)
+    assert 0 <= masked_entropy(peaked, few).item() < 1e-12
+    rand = masked_entropy(masked_log_probs(torch.randn(3, 2, 5), valid.expand(3, 2, 5), 1.0), valid.expand(3, 2, 5))
+    assert (rand[:, 0] <= math.log(3) + 1e-6).all() and (rand >= 0).all()
+    assert not torch.isnan(masked_entropy(ld.masked_fill(~valid, -float("inf")), valid)).any()
 
 
 def test_logprobs_equal_direct_computation(policy, inputs):

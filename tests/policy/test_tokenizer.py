@@ -1,6 +1,7 @@
 from recoverfly.config.sim import ActionRanges
 from recoverfly.policy.actions import ActionGrammar
-from recoverfly.policy.tokenizer import DIRECTION_PHRASES, bind_grammar, build_tokenizer, load_tokenizer
+from recoverfly.policy.tokenizer import bind_grammar, build_tokenizer, load_tokenizer
+from recoverfly.sim.prompt import DIRECTION_PHRASES
 
 from policy_fixtures import TEXTS
 

@@ -13,11 +13,11 @@ import math
 import pytest
 import torch
 
+from recoverfly.policy.decode import masked_entropy
 from recoverfly.rl.gae import compute_gae
 from recoverfly.rl.losses import (
     clipped_value_loss,
     exact_kl,
-    masked_entropy,
     masked_step_mean,
     token_ppo_loss,
 )
@@ -126,7 +126,7 @@ def train(seed: int, updates: int, lr: float = 5e-2, beta: float = 0.01, ent_coe
                 with torch.no_grad():
                     ref_dist = ref.log_dist(ctx[idx], tokens[idx, 0])
                 kl = exact_kl(dist, ref_dist, mask[idx])
-                entropy = masked_step_mean(masked_entropy(dist), mask[idx])
+                entropy = masked_step_mean(masked_entropy(dist, torch.ones_like(dist, dtype=torch.bool)), mask[idx])
                 loss = pl + 0.5 * vl + beta * kl - ent_coef * entropy
                 opt.zero_grad()
                 loss.backward()

@@ -11,7 +11,6 @@ from recoverfly.rl.losses import (
     clipped_value_loss,
     exact_kl,
     explained_variance,
-    masked_entropy,
     masked_step_mean,
     ppo_policy_loss,
     sequence_ppo_loss,
@@ -223,18 +222,6 @@ def test_exact_kl_ignores_masked_positions():
     lr_garbage = lr.clone()
     lr_garbage[~mask] = float("nan")
     assert exact_kl(lp, lr_garbage, mask).item() == pytest.approx(exact_kl(lp, lr, mask).item())
-
-
-def test_masked_entropy():
-    valid = torch.tensor([[[True, True, True, False, False], [True, True, True, True, True]]])
-    ld = _masked_log_dist(torch.zeros(1, 2, 5), valid)
-    ent = masked_entropy(ld)
-    assert ent.tolist()[0] == pytest.approx([math.log(3), math.log(5)], rel=1e-6)
-    peaked = _masked_log_dist(torch.tensor([[[0.0, 50.0, 0.0, 3.0]]]), torch.tensor([[[True, True, True, False]]]))
-    assert 0 <= masked_entropy(peaked).item() < 1e-12
-    rand = masked_entropy(_masked_log_dist(torch.randn(3, 2, 5), valid.expand(3, 2, 5)))
-    assert (rand[:, 0] <= math.log(3) + 1e-6).all() and (rand >= 0).all()
-    assert not torch.isnan(masked_entropy(ld.masked_fill(~valid, -float("inf")))).any()
 
 
 def test_explained_variance():

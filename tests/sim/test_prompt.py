@@ -55,3 +55,10 @@ def test_prompt_is_cut_and_sanitised():
     cfg = PromptConfig(max_chars=40)
     out = format_prompt("forward-left", "Target:\n a café " + "x" * 100, cfg)
     assert len(out) == 40 and "\n" not in out and "é" not in out
+
+
+def test_direction_phrases_are_every_phrase_the_sectors_give():
+    from recoverfly.sim.prompt import DIRECTION_PHRASES
+
+    given = {direction_phrase(b / 2) for b in range(-359, 361)} | {direction_phrase(None)}
+    assert given == set(DIRECTION_PHRASES) and len(DIRECTION_PHRASES) == len(given)
