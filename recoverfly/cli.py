@@ -231,7 +231,7 @@ def evaluate_cmd(
 
         check_format(record_format)  # before a long evaluation, not after it
         agent = make_agent(cfg, policy)
-    result = evaluate(cfg, policy=policy, out=out, show=not as_json, progress=not as_json, agent=agent)
+    result = evaluate(cfg, policy=policy, out=out, progress=not as_json, agent=agent)
     if record:
         from recoverfly.eval.record import record_episodes
 
@@ -239,6 +239,12 @@ def evaluate_cmd(
             typer.echo(f"recorded: {path}", err=as_json)  # stdout holds only the JSON with --json
     if as_json:
         typer.echo(json.dumps(result.metrics, indent=2))
+    else:
+        from rich.console import Console
+
+        from recoverfly.report.render import print_metrics
+
+        print_metrics(result.metrics, result.name, Console())
 
 
 # -- studies and reports ---------------------------------------------------------------

@@ -27,12 +27,12 @@ def evaluate_fresh(cfg: RecoverflyConfig, policy: str, out: Path) -> dict:
     from recoverfly.eval.evaluate import evaluate
 
     try:
-        return evaluate(cfg, policy=policy, out=out, show=False).metrics
+        return evaluate(cfg, policy=policy, out=out).metrics
     except UserError as exc:
         if "holds results of another evaluation" not in str(exc):
             raise
         shutil.rmtree(out)
-        return evaluate(cfg, policy=policy, out=out, show=False).metrics
+        return evaluate(cfg, policy=policy, out=out).metrics
 
 
 def add_to_card(stage_dir: Path, metrics: dict) -> None:

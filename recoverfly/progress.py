@@ -4,10 +4,12 @@ file or a pipe gets no bar frames, and an error stays the only line there)."""
 
 from __future__ import annotations
 
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Column
+
 
 def stderr_console():
-    from rich.console import Console
-
     return Console(stderr=True)
 
 
@@ -29,9 +31,6 @@ class Bars:
 
     def __enter__(self) -> "Bars":
         if self.enabled:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-            from rich.table import Column
-
             console = stderr_console()
             self._label = Column(no_wrap=True)
             self._progress = Progress(

@@ -21,6 +21,7 @@ from recoverfly.config.policy import BCConfig, PolicyConfig
 from recoverfly.config.rl import CurriculumConfig, KLConfig, PPOConfig, ReplayConfig
 from recoverfly.config.sim import EventsConfig, PromptConfig, RewardConfig, SimConfig
 from recoverfly.errors import ConfigError
+from recoverfly.io import write_text
 
 PRESETS_DIR = Path(__file__).resolve().parents[1] / "presets"  # package data (pyproject)
 DEFAULT_PRESET = "default"
@@ -101,8 +102,6 @@ class RecoverflyConfig(Section):
     def save(self, directory: str | Path) -> Path:
         """Write the resolved config as `directory/config.yaml`: every output says what made it
         (`recoverfly -c DIR/config.yaml ...` reruns it)."""
-        from recoverfly.io import write_text
-
         path = Path(directory) / CONFIG_FILE
         path.parent.mkdir(parents=True, exist_ok=True)
         write_text(path, self.to_yaml(), if_changed=True)  # a re-run that changes nothing touches nothing

@@ -8,7 +8,7 @@ from pydantic import Field, model_validator
 
 from recoverfly.config.base import Section
 
-# One long tail consistent with every total the paper states (Appendix A.1, BENCHMARK.md).
+# One long tail consistent with every total the paper states (the paper's Appendix A.1, "Dataset").
 PAPER_COMMON_COUNTS = (1545, 1232, 1010, 842, 710, 596, 520, 413, 330, 243, 170)
 PAPER_RARE_COUNTS = (59, 52, 45, 40, 36, 31, 31, 17)
 

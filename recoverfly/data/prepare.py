@@ -21,11 +21,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from recoverfly.config.data import DataConfig
 from recoverfly.data.episodes import EVAL_SPLITS, SPLITS, EpisodeRecord, Split, read_episodes, write_jsonl
 from recoverfly.data.sampling import SceneSampler
 from recoverfly.errors import DataError, MissingPrerequisite
+from recoverfly.progress import stderr_console
 from recoverfly.sim.objects import COLOURS, SIZES, TRAIN_CATEGORIES, UNSEEN_CATEGORIES
 from recoverfly.sim.scene import scene_catalogue, get_scene
 
@@ -193,10 +195,6 @@ def prepare_data(cfg, out: Path | None = None, force: bool = False, progress: bo
         total = sum(sum(c.values()) for c in split_counts(cfg.data).values())
         episodes: dict[Split, list[EpisodeRecord]] = {}
         if progress:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-            from recoverfly.progress import stderr_console
-
             console = stderr_console()
             with Progress(TextColumn("prepare-data"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                           console=console, disable=not console.is_terminal) as bar:

@@ -6,6 +6,7 @@ skips what is already there; `metrics.json` is recomputed from all lines at the 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import asdict, dataclass
@@ -13,18 +14,21 @@ from pathlib import Path
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EVAL_SPLITS, TEST_SPLITS
+from recoverfly.data.prepare import load_dataset
 from recoverfly.errors import DataError, UserError
 from recoverfly.eval.agents import BASELINES, Agent, make_agent
+from recoverfly.eval.metrics import aggregate, write_metrics
 from recoverfly.eval.runner import episode_rules, run_jobs
+from recoverfly.io import write_json
 from recoverfly.progress import Bars
 from recoverfly.sim.events import PAPER_RULES
-from recoverfly.io import write_json
 
 
 @dataclass
 class EvalResult:
     metrics: dict
     out_dir: Path
+    name: str  # the evaluated policy's name (a baseline's, or its checkpoint directory's)
 
 
 def eval_splits(cfg: RecoverflyConfig) -> list[str]:
@@ -36,8 +40,6 @@ def protocol_hash(cfg: RecoverflyConfig) -> str:
     """What changes an episode's outcome: the world, the events, the prompt and the decoding.
     Seeds, splits, caps and batch sizes only choose *which* episodes run, so adding a seed
     extends an evaluation instead of invalidating it."""
-    import hashlib
-
     e = cfg.eval
     outcome = {"osr_mode": e.osr_mode, "greedy": e.greedy, "temperature": e.temperature,
                "fixed_command": e.fixed_command, "start_jitter_m": e.start_jitter_m,
@@ -107,14 +109,10 @@ def evaluate(
     cfg: RecoverflyConfig,
     policy: str | None = None,
     out: Path | None = None,
-    show: bool = True,
     agent: Agent | None = None,
     progress: bool = True,
 ) -> EvalResult:
     """Evaluate one policy on the configured splits and seeds; write episodes.jsonl and metrics.json."""
-    from recoverfly.data.prepare import load_dataset
-    from recoverfly.eval.metrics import aggregate, write_metrics
-
     dataset = load_dataset(cfg)
     splits = eval_splits(cfg)
     for split in splits:  # a split the dataset lacks (val of an older one) fails before anything is written
@@ -152,10 +150,7 @@ def evaluate(
 
     metrics_path = out_dir / "metrics.json"
     if not todo and metrics_path.is_file():  # up to date: nothing to play, nothing to rewrite
-        metrics = json.loads(metrics_path.read_text())
-        if show:
-            _show(metrics, agent.name)
-        return EvalResult(metrics=metrics, out_dir=out_dir)
+        return EvalResult(json.loads(metrics_path.read_text()), out_dir, agent.name)
 
     with episodes_path.open("a") as fh, Bars(progress) as bars:
         bar = bars.add(f"evaluate {out_dir.name}", len(jobs), len(have))  # the directory the results land in
@@ -170,21 +165,4 @@ def evaluate(
 
     metrics = aggregate(done, seeds)
     write_metrics(metrics_path, metrics)
-    if show:
-        _show(metrics, agent.name)
-    return EvalResult(metrics=metrics, out_dir=out_dir)
-
-
-def _show(metrics: dict, name: str) -> None:
-    """Paper Table 1 layout per split, then the count of each termination event."""
-    from rich.console import Console
-
-    from recoverfly.report.render import to_rich
-    from recoverfly.report.tables import Entry, main_table
-
-    console = Console()
-    entry = Entry(name, metrics)
-    for split in metrics:
-        console.print(to_rich(main_table(split, [entry])))
-        events = ", ".join(f"{k} {v}" for k, v in sorted(metrics[split].get("terminations", {}).items()))
-        console.print(f"  terminations ({split}): {events}")
+    return EvalResult(metrics, out_dir, agent.name)

@@ -4,7 +4,7 @@ Pure functions over per-episode result dicts (one line of `eval/<policy>/episode
 `episode_id, split, scene, difficulty, seed, success, oracle_success, ne, path_length,
 gt_length, steps, termination`.
 
-Conventions (see BENCHMARK.md "Metrics"):
+Conventions (the paper's "Experimental Setup" metrics, computed as TravelUAV does):
 - SR, OSR, SPL are percentages; NE is the mean final distance to the goal in metres.
 - SPL term: S * max(L / max(L, P), 0) with L = gt_length - 20 (TravelUAV's `calculate_spl`:
   the reference length minus the success radius, not clipped). So a reference of 20 m or less

@@ -16,6 +16,7 @@ from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import EpisodeRecord, Pose
 from recoverfly.eval.agents import Agent
 from recoverfly.sim.events import EpisodeRules
+from recoverfly.sim.vector import VectorEnv
 
 Job = tuple[EpisodeRecord, int]  # (episode, evaluation seed)
 # watch(job, observation, path so far, done): after every reset and step of a slot; `path` is
@@ -84,8 +85,6 @@ def run_jobs(
 
     With `eval.save_trajectories` each result line holds `"trajectory": [[x, y, z], ...]`: the
     (jittered) start position, then the position after every step."""
-    from recoverfly.sim.vector import VectorEnv
-
     queue: deque[Job] = deque(jobs)
     if not queue:
         return 0

@@ -15,6 +15,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.patches import Patch
 
 from recoverfly.report.log_fields import CURVES, log_value
 from recoverfly.rl import log_keys as K
@@ -188,8 +189,6 @@ def scene_distribution_figure(manifest: Mapping[str, Any], path: Path, rare_thre
     colours = [_COLOURS[3] if r else _COLOURS[0] for _, _, r in rows]
     fig = _bars([s for s, _, _ in rows], [c for _, c, _ in rows], title, "episodes", colours, rotate=True)
     if rare_threshold is not None:
-        from matplotlib.patches import Patch
-
         fig.axes[0].legend(handles=[Patch(color=_COLOURS[0], label=f"common (≥ {rare_threshold})"),
                                     Patch(color=_COLOURS[3], label=f"rare (< {rare_threshold})")],
                            fontsize=8, frameon=False)

@@ -19,7 +19,7 @@ from rich.cells import cell_len
 from rich.table import Table as RichTable
 from rich.text import Text
 
-from recoverfly.report.tables import Cell, Column, Row, Table
+from recoverfly.report.tables import Cell, Column, Entry, Row, Table, main_table
 
 MISSING = "–"
 FORMATS = ("md", "tex", "csv")
@@ -371,6 +371,16 @@ def _rich_row(row: Row, columns: list[Column]) -> list[Text]:
             text.append(f"\n{delta}")
         texts.append(text)
     return texts
+
+
+def print_metrics(metrics: dict, name: str, console) -> None:
+    """An evaluation's metrics.json on the console: the paper's Table 1 layout per split, then
+    the count of each termination event."""
+    entry = Entry(name, metrics)
+    for split in metrics:
+        console.print(to_rich(main_table(split, [entry])))
+        events = ", ".join(f"{k} {v}" for k, v in sorted(metrics[split].get("terminations", {}).items()))
+        console.print(f"  terminations ({split}): {events}")
 
 
 # -- files ------------------------------------------------------------------------------

@@ -17,21 +17,28 @@ import numpy as np
 import torch
 
 from recoverfly.config import RecoverflyConfig
+from recoverfly.data.episodes import Pose
+from recoverfly.data.prepare import load_dataset
 from recoverfly.errors import UserError
+from recoverfly.policy.checkpoint import save_policy
+from recoverfly.policy.decode import evaluate_actions
+from recoverfly.policy.device import check_device
+from recoverfly.policy.inputs import build_inputs
+from recoverfly.policy.model import build_policy, enable_lora, merge_lora
 from recoverfly.progress import Bars
 from recoverfly.rl.loop import TrainLoop, configure_torch, print_memory_report, seed_everything, state_meta
 from recoverfly.rl.optim import split_params
 from recoverfly.rl.rollout import POLICY_KEYS, policy_obs
 from recoverfly.rl.run_dir import POLICY_DIR, STATE_FILE, is_complete, mark_pretrained, pretrain_dir, pretrain_hash
-
+from recoverfly.sim.kinematics import wrap_angle
+from recoverfly.sim.objects import COLOURS, SIZES, TRAIN_CATEGORIES, UNSEEN_CATEGORIES
+from recoverfly.sim.prompt import DIRECTION_PHRASES, format_prompt
+from recoverfly.sim.vector import VectorEnv
 
 
 def tokenizer_corpus(cfg: RecoverflyConfig, train_episodes) -> list[str]:
     """Prompt texts the tokenizer is trained on: train instructions, direction phrases, and the
     object catalogue's words (the world's vocabulary, as a pretrained LM would know it)."""
-    from recoverfly.sim.objects import COLOURS, SIZES, TRAIN_CATEGORIES, UNSEEN_CATEGORIES
-    from recoverfly.sim.prompt import DIRECTION_PHRASES, format_prompt
-
     texts = [format_prompt(d, ep.instruction, cfg.prompt) for ep in train_episodes for d in DIRECTION_PHRASES[:1]]
     texts += [format_prompt(d, "", cfg.prompt) for d in DIRECTION_PHRASES]
     words = list(TRAIN_CATEGORIES) + list(UNSEEN_CATEGORIES) + list(COLOURS) + list(SIZES)
@@ -41,10 +48,6 @@ def tokenizer_corpus(cfg: RecoverflyConfig, train_episodes) -> list[str]:
 
 def build_initial_policy(cfg: RecoverflyConfig, train_episodes):
     """A fresh policy (or one over `policy.backbone.path`, with that checkpoint's tokenizer)."""
-    from recoverfly.policy.model import build_policy
-
-    from recoverfly.policy.device import check_device
-
     return build_policy(cfg, tokenizer_corpus(cfg, train_episodes)).to(check_device(cfg.run.device))
 
 
@@ -54,7 +57,7 @@ def _recovery_command(ep, k: int, pose, cfg: RecoverflyConfig) -> tuple[float, f
     target = path[min(k + 2, len(path) - 1)]
     x, y, z, yaw = pose
     heading = math.atan2(target[1] - y, target[0] - x)
-    dpsi = (heading - yaw + math.pi) % (2 * math.pi) - math.pi
+    dpsi = wrap_angle(heading - yaw)
     a = cfg.sim.actions
     dx = float(np.clip(math.hypot(target[0] - x, target[1] - y), *a.forward))
     dz = float(np.clip(target[2] - z, *a.vertical))
@@ -74,8 +77,6 @@ def _expert_commands(ep) -> list[dict]:
 def demonstration_env(cfg: RecoverflyConfig, scene_lookup=None, object_builder=None):
     """The env slots demonstrations are rendered in: one per worker (`run.num_workers`), or one
     in-process slot. Rendering does not depend on this choice."""
-    from recoverfly.sim.vector import VectorEnv
-
     workers = cfg.run.num_workers
     return VectorEnv(cfg, num_envs=max(1, workers), num_workers=workers, episode_source=lambda slot: None,
                      scene_lookup=scene_lookup, object_builder=object_builder)
@@ -90,8 +91,6 @@ def render_demonstrations(cfg: RecoverflyConfig, episodes, grammar, pad_id: int,
     then `rng` decides, state by state in episode order, which states are perturbed and how
     (the draws of a sequential replay), then the perturbed starts are rendered (each a fresh
     reset, in a world apart from the expert's trajectory). `progress(n)`: n episodes done."""
-    from recoverfly.data.episodes import Pose
-
     own = venv is None
     venv = venv or demonstration_env(cfg)
     keys = POLICY_KEYS + ("pose",)
@@ -148,9 +147,6 @@ def bc_epoch(policy, samples, loop: TrainLoop, batch_size: int, gen: torch.Gener
 
 def _bc_step(policy, samples, idx, grad: bool):
     """Cross-entropy over the valid decision tokens and token accuracy on one batch."""
-    from recoverfly.policy.decode import evaluate_actions
-    from recoverfly.policy.inputs import build_inputs
-
     inputs = build_inputs(policy, [samples[i][0] for i in idx])
     tokens = torch.tensor([samples[i][1] for i in idx], dtype=torch.long, device=policy.device)
     mask = torch.tensor([samples[i][2] for i in idx], dtype=torch.bool, device=policy.device)
@@ -166,10 +162,6 @@ def _bc_step(policy, samples, idx, grad: bool):
 def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = False, progress: bool = True,
              restart_stale: bool = False) -> Path:
     """Behaviour-clone the expert; returns the directory holding `policy/` and the BC log."""
-    from recoverfly.data.prepare import load_dataset
-    from recoverfly.policy.checkpoint import save_policy
-    from recoverfly.policy.model import enable_lora, merge_lora
-
     out = pretrain_dir(cfg, out)
     meta = {"stage": 0, "config": pretrain_hash(cfg)}
     if is_complete(out, meta):

@@ -20,7 +20,9 @@ import torch
 from recoverfly.errors import UserError
 from recoverfly.policy.device import format_memory_report, memory_report
 from recoverfly.rl.distributed import DistContext
+from recoverfly.rl.optim import NonFiniteError, build_optimizer, clip_and_check
 from recoverfly.rl.run_dir import LOG_FILE, STATE_FILE
+from recoverfly.rl.schedule import build_scheduler
 
 
 
@@ -49,9 +51,6 @@ class TrainLoop:
     def __init__(self, module: torch.nn.Module, out_dir: Path, groups: dict[str, list], lrs: dict[str, float],
                  weight_decay: float, grad_clip: float, warmup: int, total_steps: int, decay: float,
                  dist: DistContext | None = None, tensorboard: bool = False) -> None:
-        from recoverfly.rl.optim import build_optimizer
-        from recoverfly.rl.schedule import build_scheduler
-
         self.module = module
         self.out_dir = Path(out_dir)
         self.dist = dist or DistContext()
@@ -84,8 +83,6 @@ class TrainLoop:
     def apply(self, frozen: tuple[torch.nn.Parameter, ...] | list = ()) -> float:
         """all-reduce -> clip (NaN/Inf guard) -> step on the accumulated gradients, then clear
         them; `frozen` parameters get no update (their gradients are dropped first)."""
-        from recoverfly.rl.optim import NonFiniteError, clip_and_check
-
         for p in frozen:
             p.grad = None
         self.dist.all_reduce_grads(self.params)

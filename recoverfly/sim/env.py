@@ -22,8 +22,10 @@ from recoverfly.data.episodes import EpisodeRecord, ObjectRecord
 from recoverfly.sim.backend import BackendFactory, SimBackend
 from recoverfly.sim.events import PAPER_RULES, EpisodeRules, EventTracker, depth_too_close
 from recoverfly.sim.kinematics import DronePose, kinematic_step
+from recoverfly.sim.objects import build_object
 from recoverfly.sim.prompt import PROMPT_CHARSET, PromptBuilder
 from recoverfly.sim.reward import reward_terms
+from recoverfly.sim.scene import get_scene
 from recoverfly.sim.scene_spec import ObjectSpec, SceneSpec
 from recoverfly.sim.world import World
 
@@ -34,14 +36,10 @@ ObjectBuilder = Callable[[ObjectRecord], ObjectSpec]
 
 
 def _default_scene_lookup(scene_id: str, data_cfg: Any) -> SceneSpec:
-    from recoverfly.sim.scene import get_scene
-
     return get_scene(scene_id, data_cfg)
 
 
 def _default_object_builder(rec: ObjectRecord) -> ObjectSpec:
-    from recoverfly.sim.objects import build_object
-
     return build_object(rec)
 
 

@@ -19,7 +19,7 @@ class StubAgent:
 def harness(tmp_path, monkeypatch):
     """evaluate() over a 2-episode fake split whose jobs are counted instead of simulated."""
     episodes = [SimpleNamespace(id=f"e{i}") for i in range(2)]
-    monkeypatch.setattr("recoverfly.data.prepare.load_dataset", lambda cfg: SimpleNamespace(split=lambda n: episodes))
+    monkeypatch.setattr(ev, "load_dataset", lambda cfg: SimpleNamespace(split=lambda n: episodes))
     played = []
 
     def run_jobs(cfg, agent, jobs, on_result):
@@ -37,7 +37,7 @@ def harness(tmp_path, monkeypatch):
 
 
 def evaluate(cfg, policy, out):
-    return ev.evaluate(cfg, policy=policy, out=out, show=False, agent=StubAgent(), progress=False)
+    return ev.evaluate(cfg, policy=policy, out=out, agent=StubAgent(), progress=False)
 
 
 def test_relative_and_absolute_policy_paths_are_one_evaluation(harness, tmp_path):

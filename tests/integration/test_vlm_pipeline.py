@@ -31,6 +31,6 @@ def test_pretrain_train_both_stages_and_evaluate_a_vlm(arch, tiny_run, tiny_vlms
         assert rec[OPTIMIZER_STEPS] >= 1 and rec[KL_REF] >= 0
     saved = json.loads((s2 / "policy" / "policy.json").read_text())
     assert saved["policy"]["backbone"]["path"] == str(tiny_vlms[arch]) and (s2 / "policy" / "image_processor").is_dir()
-    result = evaluate(cfg, policy=str(s2), show=False, progress=False)
+    result = evaluate(cfg, policy=str(s2), progress=False)
     episodes = (result.out_dir / "episodes.jsonl").read_text().splitlines()
     assert episodes and set(result.metrics) >= {"seen", "unseen-map", "unseen-object"}

@@ -170,7 +170,7 @@ def test_untrained_policy_is_not_optimal():
 
 
 def test_zero_lr_update_keeps_ratio_exactly_one_and_is_deterministic():
-    # PPO.md 5.5 item 1 (lr = 0: every epoch sees ratio 1) and item 12 (same seed, same losses).
+    # lr = 0: every epoch sees ratio 1; and the same seed gives the same losses.
     log_a: list[dict] = []
     train(seed=1, updates=3, lr=0.0, log=log_a)
     assert all(s["ratio_min"] == 1.0 and s["ratio_max"] == 1.0 for s in log_a)

@@ -1,4 +1,5 @@
-"""PPO losses: PPO.md 5.5 items 1, 2, 4, 5, 6, 7, 8, 10 with numbers."""
+"""PPO losses with numbers: ratio 1 before the first step, clipping kills the gradient, exact KL,
+masks, shape guards, the direction of the update, token vs sequence level, gradient accumulation."""
 
 from __future__ import annotations
 
@@ -234,7 +235,7 @@ def test_explained_variance():
 
 @pytest.mark.parametrize("level", ["token", "sequence"])
 def test_microbatch_accumulation_equals_full_batch(level):
-    # PPO.md 5.5 item 9: 1 x 8 == 8 x 1 gradient accumulation (each microbatch loss / 8).
+    # 1 x 8 == 8 x 1 gradient accumulation (each microbatch loss / 8).
     new, old, adv, mask = _batch(seed=7, B=8, K=4)
     full_in = new.clone().requires_grad_(True)
     ppo_policy_loss(level, full_in, old, adv, mask, 0.2)[0].backward()
