@@ -64,6 +64,12 @@ def user_errors(fn: Callable) -> Callable:
             return fn(*args, **kwargs)
         except UserError as exc:
             _fail(str(exc))
+        except OSError as exc:  # a write the file system refused: full disk, read-only, a file in the way
+            from recoverfly.io import OUTPUT_ERRNOS, describe_os_error
+
+            if exc.errno not in OUTPUT_ERRNOS:
+                raise
+            _fail(describe_os_error(exc))
         except KeyboardInterrupt:
             typer.echo("interrupted; re-run the same command to resume", err=True)
             raise typer.Exit(code=130)
@@ -145,7 +151,7 @@ def pretrain_cmd(
 
     cfg = _load(config, set_)
     t0 = time.perf_counter()
-    path = pretrain(cfg, out=out, resume=resume)
+    path = pretrain(cfg, out=out, must_resume=resume)
     typer.echo(f"initial policy: {path}")
     typer.echo(f"wall time: {time.perf_counter() - t0:.0f} s")
 

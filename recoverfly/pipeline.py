@@ -15,7 +15,7 @@ import yaml
 
 from recoverfly.config import PRESETS_DIR, RecoverflyConfig
 from recoverfly.errors import ConfigError, MissingPrerequisite, UserError
-from recoverfly.io import write_json
+from recoverfly.io import make_output_dir, output_errors, output_lock, waiting_for_locks, write_json
 from recoverfly.report.runs import TRAIN_SEEDS_FILE
 
 STUDIES_DIR = PRESETS_DIR / "studies"
@@ -81,15 +81,16 @@ def run_pipeline(cfg: RecoverflyConfig) -> Path:
     from recoverfly.data.prepare import prepare_data
     from recoverfly.rl.bc import pretrain
 
-    run_dir = cfg.run_dir
-    cfg.save(run_dir)
-    prepare_data(cfg)
-    init = pretrain(cfg, resume=True, restart_stale=True)
-    train_and_evaluate(cfg, run_dir, init)
-    for name in BASELINES:
-        evaluate_fresh(cfg, name, run_dir / "eval" / name)
-    add_to_card(init, evaluate_fresh(cfg, str(init), run_dir / "eval" / "init"))
-    build_report(cfg, "all", [run_dir], run_dir / "report")
+    run_dir = make_output_dir(cfg.run_dir)
+    with output_lock(run_dir, "pipeline"):
+        cfg.save(run_dir)
+        prepare_data(cfg)
+        init = pretrain(cfg, resume=True, restart_stale=True)
+        train_and_evaluate(cfg, run_dir, init)
+        for name in BASELINES:
+            evaluate_fresh(cfg, name, run_dir / "eval" / name)
+        add_to_card(init, evaluate_fresh(cfg, str(init), run_dir / "eval" / "init"))
+        build_report(cfg, "all", [run_dir], run_dir / "report")
     return run_dir / "report" / "report.md"
 
 
@@ -103,14 +104,20 @@ def load_study(name: str) -> dict:
 
 def run_study(cfg: RecoverflyConfig, study: str) -> Path:
     """Every variant of a study from the run's shared dataset and initial policy."""
+    spec = load_study(study)
+    study_dir = make_output_dir(cfg.run_dir / "studies" / study)
+    with output_lock(study_dir, f"study {study}"):
+        return _run_study(cfg, study, spec, study_dir)
+
+
+def _run_study(cfg: RecoverflyConfig, study: str, spec: dict, study_dir: Path) -> Path:
+    """`run_study` with the study directory locked."""
     from recoverfly.data.prepare import prepare_data
     from recoverfly.rl.bc import pretrain
 
-    spec = load_study(study)
-    prepare_data(cfg)
-    init = pretrain(cfg, resume=True, restart_stale=True)
-    study_dir = cfg.run_dir / "studies" / study
-    study_dir.mkdir(parents=True, exist_ok=True)
+    with waiting_for_locks():  # shared with a pipeline that may be writing them now
+        prepare_data(cfg)
+        init = pretrain(cfg, resume=True, restart_stale=True)
     cfg.save(study_dir)
     for variant in spec["variants"]:
         vdir = study_dir / variant["name"]
@@ -149,8 +156,8 @@ def build_report(cfg: RecoverflyConfig, kind: str, run_dirs: list[Path], out: Pa
         if not Path(d).is_dir():
             hint = f"recoverfly study --study {study}" if study else "recoverfly pipeline"
             raise MissingPrerequisite(f"{d} does not exist: run `{hint}` first")
-    out = Path(out) if out else cfg.run_dir / "report"
-    cfg.save(out)
-    return report(kind, [Path(d) for d in run_dirs], out,
-                  console=console, seeds=[str(s) for s in cfg.eval.seeds],
-                  rare_threshold=cfg.curriculum.rare_threshold)
+    out_dir = make_output_dir(Path(out) if out else cfg.run_dir / "report")
+    with output_lock(out_dir, "report"), output_errors(out_dir):
+        cfg.save(out_dir)
+        return report(kind, [Path(d) for d in run_dirs], out_dir, console=console,
+                      seeds=[str(s) for s in cfg.eval.seeds], rare_threshold=cfg.curriculum.rare_threshold)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import difflib
 import hashlib
 import json
+import re
 from pathlib import Path
 from typing import Any, Literal
 
@@ -37,7 +38,7 @@ class RunConfig(Section):
         None, description="training seeds of every RL variant in `pipeline` and `study` (one run each, from the "
                           "same dataset and initial policy); None = [run.seed]. The run.seed one keeps the "
                           "run's own paths, another S goes to RUN/seedS/")
-    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1, ... (under torchrun: each rank's LOCAL_RANK GPU)")
+    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:N, mps (under torchrun: each rank's LOCAL_RANK GPU)")
     dtype: Literal["float32", "bfloat16"] = Field(
         "float32", description="bfloat16: the backbone stored in bf16 and forwards autocast on CUDA; "
                                "log-probs, KL and the value head stay fp32")
@@ -56,6 +57,26 @@ class RunConfig(Section):
     def training_seeds(self) -> list[int]:
         """The RL training seeds: `train_seeds`, else the one `seed`."""
         return list(self.train_seeds) if self.train_seeds is not None else [self.seed]
+
+    @field_validator("device")
+    @classmethod
+    def _device_available(cls, device: str) -> str:
+        """Unknown or unavailable devices fail here, naming the key, not inside torch mid-run."""
+        if not re.fullmatch(r"cpu|cuda(:\d+)?|mps", device):
+            raise ValueError("unknown device; use cpu, cuda, cuda:N or mps")
+        if device == "cpu":
+            return device  # no torch import: `config show` stays instant
+        import torch
+
+        if device.startswith("cuda"):
+            index = int(device.partition(":")[2] or 0)
+            if not torch.cuda.is_available():
+                raise ValueError("CUDA is not available on this machine (torch sees no GPU)")
+            if index >= torch.cuda.device_count():
+                raise ValueError(f"this machine has {torch.cuda.device_count()} CUDA device(s)")
+        elif not torch.backends.mps.is_available():
+            raise ValueError("MPS is not available on this machine")
+        return device
 
 
 class RecoverflyConfig(Section):
@@ -137,16 +158,22 @@ def preset_names() -> list[str]:
 
 def _read_yaml(path: Path) -> dict[str, Any]:
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(path.read_bytes().decode("utf-8")) or {}
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({exc.__class__.__name__}: {str(exc).splitlines()[0]})") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: a config file must hold a mapping of sections")
     return data
 
 
-def _resolve_preset(name_or_path: str) -> tuple[str, dict[str, Any]]:
+def _resolve_preset(name_or_path: str, chain: tuple[Path, ...] = ()) -> tuple[str, dict[str, Any]]:
     """Preset name or YAML path -> (preset name, raw dict with `base:` inheritance applied)."""
+    if not str(name_or_path).strip():
+        raise ConfigError("-c '': give a preset name or a YAML path")
     path = Path(name_or_path)
     if path.suffix in (".yaml", ".yml") or path.exists():
         if not path.is_file():
@@ -160,13 +187,16 @@ def _resolve_preset(name_or_path: str) -> tuple[str, dict[str, Any]]:
             hint = f" (did you mean {near[0]!r}?)" if near else ""
             raise ConfigError(f"unknown preset {name_or_path!r}{hint}; presets: {', '.join(names)}")
         name = name_or_path
+    if path.resolve() in chain:
+        cycle = " -> ".join(str(p) for p in (*chain, path.resolve()))
+        raise ConfigError(f"{path}: `base:` refers back to itself ({cycle})")
     raw = _read_yaml(path)
     base = raw.pop("base", None)
     if base is not None:
         base_path = Path(base) if str(base).endswith((".yaml", ".yml")) else PRESETS_DIR / f"{base}.yaml"
         if not base_path.is_absolute() and not base_path.is_file():
             base_path = path.parent / str(base)
-        _, base_raw = _resolve_preset(str(base_path if base_path.is_file() else base))
+        _, base_raw = _resolve_preset(str(base_path if base_path.is_file() else base), (*chain, path.resolve()))
         base_raw.pop("preset", None)
         raw = _deep_merge(base_raw, raw)
     raw.setdefault("preset", name)
@@ -236,12 +266,15 @@ def _format_error(exc: ValidationError, raw: dict[str, Any], source: str) -> str
         near = difflib.get_close_matches(str(err["loc"][-1]), allowed, n=1)
         hint = f" (did you mean {near[0]!r}?)" if near else ""
         return f"{source}: unknown key {loc!r}{hint}; allowed: {', '.join(allowed)}"
-    if not loc:  # a rule across sections: the message names the keys
-        return f"{source}: {err['msg'].removeprefix('Value error, ')}"
-    if err["type"] == "value_error" and isinstance(err.get("input"), dict):  # a rule across a section's keys
-        return f"{source}: {loc}: {err['msg'].removeprefix('Value error, ')}"
+    msg = err["msg"].removeprefix("Value error, ")
     value = err.get("input")
-    return f"{source}: {loc} = {value!r} is not allowed: {err['msg']}"
+    if not loc:  # a rule across sections: the message names the keys
+        return f"{source}: {msg}"
+    if err["type"] == "value_error" and isinstance(value, dict):  # a rule across a section's keys
+        return f"{source}: {loc}: {msg}"
+    if isinstance(value, dict):  # a rule across keys: the message names them
+        return f"{source}: {msg}"
+    return f"{source}: {loc} = {value!r} is not allowed: {msg}"
 
 
 def _validate(raw: dict[str, Any], source: str) -> RecoverflyConfig:
@@ -253,7 +286,7 @@ def _validate(raw: dict[str, Any], source: str) -> RecoverflyConfig:
 
 def load_config(name_or_path: str | None = None, overrides: list[str] | dict[str, Any] | None = None) -> RecoverflyConfig:
     """Preset (or YAML file) + overrides -> a validated config. Raises ConfigError."""
-    name, raw = _resolve_preset(name_or_path or DEFAULT_PRESET)
+    name, raw = _resolve_preset(DEFAULT_PRESET if name_or_path is None else name_or_path)
     cfg = _validate(raw, source=f"config {name!r}")
     if overrides:
         pairs = overrides if isinstance(overrides, dict) else parse_overrides(overrides)

@@ -67,7 +67,7 @@ class DataConfig(Section):
 class EvalConfig(Section):
     """Closed-loop evaluation protocol (TravelUAV metrics)."""
 
-    seeds: tuple[int, ...] = (1, 42, 12345)
+    seeds: tuple[int, ...] = Field((1, 42, 12345), min_length=1, description="evaluation seeds (at least one)")
     split: Literal["seen", "unseen-map", "unseen-object", "val", "all"] = Field(
         "all", description="'all': the three test splits; 'val': the validation split (tasks of the training "
                            "scenes, disjoint from train), for choosing settings without the test splits")

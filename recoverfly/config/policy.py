@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from recoverfly.config.base import Section
 
@@ -22,6 +22,14 @@ class BackboneConfig(Section):
     intermediate_size: int = Field(256, ge=8)
     max_position_embeddings: int = Field(256, ge=16)
     vocab_size: int = Field(512, ge=64, description="text vocabulary of the local tokenizer")
+
+    @model_validator(mode="after")
+    def _heads_divide_hidden(self) -> "BackboneConfig":
+        # Checked here, not deep in transformers: a built backbone needs whole heads.
+        if self.path is None and self.hidden_size % self.num_heads:
+            raise ValueError(f"policy.backbone.num_heads ({self.num_heads}) must divide "
+                             f"policy.backbone.hidden_size ({self.hidden_size})")
+        return self
 
 
 class VisionConfig(Section):

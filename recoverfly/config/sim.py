@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import math
+import string
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from recoverfly.config.base import Section
 
@@ -42,6 +43,12 @@ class SimConfig(Section):
     depth_collision_distance: float = Field(1.0, gt=0, description="front depth closer than this counts")
     depth_collision_fraction: float = Field(0.1, gt=0, le=1, description="share of close pixels for a collision")
     actions: ActionRanges = ActionRanges()
+
+    @model_validator(mode="after")
+    def _near_before_far(self) -> "SimConfig":
+        if self.near >= self.far:
+            raise ValueError(f"sim.near ({self.near}) must be less than sim.far ({self.far})")
+        return self
 
 
 EventName = Literal["success", "collision", "stuck", "away", "early_stop", "timeout"]
@@ -83,9 +90,26 @@ class RewardConfig(Section):
     invalid: float = -0.5
 
 
+PROMPT_FIELDS = ("direction", "description")  # what sim.prompt.format_prompt fills in
+
+
 class PromptConfig(Section):
     """AerialVLA-style per-step text prompt."""
 
     hint: Literal["per_step", "initial", "none"] = "per_step"
     template: str = "Fly {direction} and find the target. {description}"
     max_chars: int = Field(256, ge=32, description="prompt text is cut to this many characters")
+
+    @field_validator("template")
+    @classmethod
+    def _known_fields(cls, template: str) -> str:
+        """Only {direction} and {description} are filled in; anything else would fail mid-run."""
+        try:
+            fields = [f for _, f, _, _ in string.Formatter().parse(template) if f is not None]
+        except ValueError as exc:
+            raise ValueError(f"not a valid template ({exc})") from None
+        unknown = sorted({f for f in fields if f not in PROMPT_FIELDS})
+        if unknown:
+            raise ValueError(f"unknown field(s) {', '.join('{' + f + '}' for f in unknown)}; "
+                             f"allowed: {', '.join('{' + f + '}' for f in PROMPT_FIELDS)}")
+        return template

@@ -89,7 +89,12 @@ def read_episodes(path: Path) -> list[EpisodeRecord]:
     if not path.is_file():
         raise DataError(f"{path}: dataset file is missing")
     out: list[EpisodeRecord] = []
-    text = path.read_text()
+    raw_bytes = path.read_bytes()
+    try:
+        text = raw_bytes.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        lineno = raw_bytes[:exc.start].count(b"\n") + 1
+        raise DataError(f"{path}: line {lineno}: not UTF-8 text") from None
     if text and not text.endswith("\n"):
         raise DataError(f"{path}: line {text.count(chr(10)) + 1}: truncated (no final newline)")
     for lineno, line in enumerate(text.splitlines(), start=1):

@@ -14,8 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ from recoverfly.config.data import DataConfig
 from recoverfly.data.episodes import EVAL_SPLITS, SPLITS, EpisodeRecord, Split, read_episodes, write_jsonl
 from recoverfly.data.sampling import SceneSampler
 from recoverfly.errors import DataError, MissingPrerequisite
+from recoverfly.io import make_output_dir, output_errors, output_lock, replace_dir, write_text
 from recoverfly.progress import stderr_console
 from recoverfly.sim.objects import COLOURS, SIZES, TRAIN_CATEGORIES, UNSEEN_CATEGORIES
 from recoverfly.sim.scene import scene_catalogue, get_scene
@@ -169,12 +169,12 @@ def _up_to_date(out: Path, cfg) -> bool:
         manifest = json.loads((out / MANIFEST).read_text())
     except (OSError, ValueError):
         return False
-    if manifest.get("config_hash") != config_hash(cfg):
+    if not isinstance(manifest, dict) or manifest.get("config_hash") != config_hash(cfg):
         return False
-    splits = manifest.get("splits", {})
-    if any(split not in splits for split in SPLITS):  # written before val existed: add it
+    splits = manifest.get("splits")
+    if not isinstance(splits, dict) or any(split not in splits for split in SPLITS):  # written before val existed: add it
         return False
-    return all((out / s["file"]).is_file() for s in splits.values())
+    return all(isinstance(s, dict) and (out / str(s.get("file"))).is_file() for s in splits.values())
 
 
 def _exclude(split: Split, done: dict[Split, list[EpisodeRecord]]) -> frozenset:
@@ -182,41 +182,63 @@ def _exclude(split: Split, done: dict[Split, list[EpisodeRecord]]) -> frozenset:
     return frozenset(task_key(r) for r in done["train"]) if split == "val" else frozenset()
 
 
+def dataset_files() -> set[str]:
+    """The names prepare-data writes into a dataset directory (and nothing else)."""
+    from recoverfly.config import CONFIG_FILE
+
+    return {MANIFEST, CONFIG_FILE, *(f"{split}.jsonl" for split in SPLITS)}
+
+
+def check_replaceable(out: Path) -> None:
+    """Refuse an --out that prepare-data must not replace: a file, or a directory holding
+    anything it did not write (never deleted, even with --force)."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise DataError(f"{out} is a file, not a dataset directory: choose another --out")
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in dataset_files())
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise DataError(f"{out} is not a recoverfly dataset (it holds {shown}); prepare-data never deletes "
+                        "files it did not write, even with --force: choose another --out or empty it")
+
+
 def prepare_data(cfg, out: Path | None = None, force: bool = False, progress: bool = True) -> Path:
     """Generate the dataset into `out` (default cfg.data_dir); a no-op when it is up to date."""
     out = Path(out) if out is not None else Path(cfg.data_dir)
-    if not force and _up_to_date(out, cfg):
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    try:
-        total = sum(sum(c.values()) for c in split_counts(cfg.data).values())
-        episodes: dict[Split, list[EpisodeRecord]] = {}
-        if progress:
-            console = stderr_console()
-            with Progress(TextColumn("prepare-data"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                          console=console, disable=not console.is_terminal) as bar:
-                task = bar.add_task("episodes", total=total)
-                for split in SPLITS:
-                    episodes[split] = generate_split(cfg, split, bar, task, _exclude(split, episodes))
-        else:
+    check_replaceable(out)
+    make_output_dir(out.parent)
+    with output_lock(out, "prepare-data"):
+        if not force and _up_to_date(out, cfg):
+            return out
+        check_replaceable(out)  # again under the lock: another process may have written it
+        with tempfile.TemporaryDirectory(prefix=f".{out.name}.tmp-", dir=out.parent) as tmp_name:
+            tmp = Path(tmp_name) / "dataset"
+            tmp.mkdir()
+            _generate(cfg, tmp, progress)
+            replace_dir(tmp, out)
+    return out
+
+
+def _generate(cfg, tmp: Path, progress: bool) -> None:
+    """Every split's JSONL and the manifest, written into `tmp`."""
+    total = sum(sum(c.values()) for c in split_counts(cfg.data).values())
+    episodes: dict[Split, list[EpisodeRecord]] = {}
+    if progress:
+        console = stderr_console()
+        with Progress(TextColumn("prepare-data"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                      console=console, disable=not console.is_terminal) as bar:
+            task = bar.add_task("episodes", total=total)
             for split in SPLITS:
-                episodes[split] = generate_split(cfg, split, exclude=_exclude(split, episodes))
+                episodes[split] = generate_split(cfg, split, bar, task, _exclude(split, episodes))
+    else:
+        for split in SPLITS:
+            episodes[split] = generate_split(cfg, split, exclude=_exclude(split, episodes))
+    with output_errors(tmp):
         for split, recs in episodes.items():
             write_jsonl(tmp / f"{split}.jsonl", recs)
-        manifest = _manifest(cfg, tmp, episodes)
-        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-        cfg.save(tmp)
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        if out.exists():
-            os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return out
+    write_text(tmp / MANIFEST, json.dumps(_manifest(cfg, tmp, episodes), indent=1, sort_keys=True) + "\n")
+    cfg.save(tmp)
 
 
 # -- loading -----------------------------------------------------------------------------------
@@ -260,11 +282,14 @@ def load_dataset(cfg, path: Path | None = None) -> Dataset:
     if not mpath.is_file():
         raise MissingPrerequisite(f"no dataset at {path} ({MANIFEST} is missing): run `recoverfly prepare-data` first")
     try:
-        manifest = json.loads(mpath.read_text())
+        manifest = json.loads(mpath.read_bytes().decode("utf-8"))
         splits = manifest["splits"]
         built_with = manifest["config_hash"]
     except (ValueError, KeyError, TypeError) as exc:
         raise DataError(f"{mpath}: not a valid manifest ({exc.__class__.__name__}: {exc})") from None
+    if not isinstance(splits, dict):
+        raise DataError(f"{mpath}: not a valid manifest ('splits' is a {type(splits).__name__}, not a mapping); "
+                        "run `recoverfly prepare-data --force`")
     want = config_hash(cfg)
     if built_with != want:
         raise DataError(f"{path} was built with another config (data hash {built_with}, this config {want}); "
@@ -276,6 +301,7 @@ def load_dataset(cfg, path: Path | None = None) -> Dataset:
         if split not in splits:
             raise DataError(f"{mpath}: split {split!r} is missing from the manifest")
         entry = splits[split]
+        _check_entry(mpath, split, entry)
         fpath = path / entry["file"]
         if not fpath.is_file():
             raise DataError(f"{fpath}: dataset file is missing; run `recoverfly prepare-data --force`")
@@ -289,6 +315,19 @@ def load_dataset(cfg, path: Path | None = None) -> Dataset:
                 raise DataError(f"{fpath}: line {lineno}: split {r.split!r} in the {split} file")
         episodes[split] = recs
     return Dataset(path, manifest, episodes)
+
+
+MANIFEST_ENTRY = {"file": str, "count": int, "sha256": str, "line_sha256": list}
+
+
+def _check_entry(mpath: Path, split: str, entry) -> None:
+    """A manifest entry has every field load_dataset reads, of the right type."""
+    if not isinstance(entry, dict):
+        raise DataError(f"{mpath}: split {split!r}: not a mapping; run `recoverfly prepare-data --force`")
+    for key, kind in MANIFEST_ENTRY.items():
+        if not isinstance(entry.get(key), kind):
+            what = "missing" if key not in entry else f"not a {kind.__name__}"
+            raise DataError(f"{mpath}: split {split!r}: field {key!r} is {what}; run `recoverfly prepare-data --force`")
 
 
 def _explain_mismatch(fpath: Path, entry: dict[str, Any]) -> None:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -17,9 +16,9 @@ from recoverfly.data.episodes import EVAL_SPLITS, TEST_SPLITS
 from recoverfly.data.prepare import load_dataset
 from recoverfly.errors import DataError, UserError
 from recoverfly.eval.agents import BASELINES, Agent, make_agent
-from recoverfly.eval.metrics import aggregate, write_metrics
+from recoverfly.eval.metrics import aggregate, check_results, metrics_bytes, write_metrics
 from recoverfly.eval.runner import episode_rules, run_jobs
-from recoverfly.io import write_json
+from recoverfly.io import append_line, make_output_dir, output_errors, output_lock, write_json, write_text
 from recoverfly.progress import Bars
 from recoverfly.sim.events import PAPER_RULES
 
@@ -55,19 +54,20 @@ def _read_done(path: Path) -> list[dict]:
     """Lines already written; a torn last line (killed mid-write) is dropped and rewritten."""
     if not path.is_file():
         return []
-    lines = path.read_text().splitlines(keepends=True)
+    lines = path.read_bytes().splitlines(keepends=True)
     done: list[dict] = []
     for lineno, line in enumerate(lines, start=1):
         try:
-            done.append(json.loads(line))
-        except json.JSONDecodeError:
+            record = json.loads(line.decode("utf-8"))
+        except ValueError:  # JSON or UTF-8
             if lineno == len(lines):
                 break
             raise DataError(f"{path}: line {lineno}: not valid JSON; delete the file to re-run") from None
-    if len(done) != len(lines) or (lines and not lines[-1].endswith("\n")):
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text("".join(json.dumps(d, sort_keys=True) + "\n" for d in done))
-        os.replace(tmp, path)
+        if not isinstance(record, dict):
+            raise DataError(f"{path}: line {lineno}: not an episode result; delete the file to re-run")
+        done.append(record)
+    if len(done) != len(lines) or (lines and not lines[-1].endswith(b"\n")):
+        write_text(path, "".join(json.dumps(d, sort_keys=True) + "\n" for d in done))
     return done
 
 
@@ -93,7 +93,7 @@ def _check_meta(out_dir: Path, meta: dict) -> None:
     """Refuse to mix results of another policy or protocol into one directory."""
     path = out_dir / "eval_meta.json"
     if path.is_file():
-        old = json.loads(path.read_text())
+        old = _read_meta(path)
         if not _same_meta(old, meta):
             changed = sorted(k for k in set(old) | set(meta) if old.get(k) != meta.get(k))
             raise UserError(
@@ -103,6 +103,16 @@ def _check_meta(out_dir: Path, meta: dict) -> None:
         if old == meta:
             return
     write_json(path, meta)
+
+
+def _read_meta(path: Path) -> dict:
+    try:
+        old = json.loads(path.read_bytes().decode("utf-8"))
+    except ValueError:
+        raise DataError(f"{path}: damaged (not valid JSON); delete {path.parent} to re-run the evaluation") from None
+    if not isinstance(old, dict):
+        raise DataError(f"{path}: damaged (not a JSON object); delete {path.parent} to re-run the evaluation")
+    return old
 
 
 def evaluate(
@@ -118,9 +128,16 @@ def evaluate(
     for split in splits:  # a split the dataset lacks (val of an older one) fails before anything is written
         dataset.split(EVAL_SPLITS[split])
     agent = agent or make_agent(cfg, policy)
-    out_dir = Path(out) if out else cfg.run_dir / "eval" / agent.name
-    out_dir.mkdir(parents=True, exist_ok=True)
-    cfg.save(out_dir)
+    out_dir = make_output_dir(Path(out) if out else cfg.run_dir / "eval" / agent.name)
+    with output_lock(out_dir, "evaluate"):
+        cfg.save(out_dir)
+        return _evaluate_into(cfg, policy, out_dir, agent, progress, dataset)
+
+
+def _evaluate_into(cfg: RecoverflyConfig, policy: str | None, out_dir: Path, agent: Agent, progress: bool,
+                   dataset) -> EvalResult:
+    """`evaluate` with the output directory locked."""
+    splits = eval_splits(cfg)
     seeds = list(cfg.eval.seeds)
     _check_meta(
         out_dir,
@@ -144,25 +161,30 @@ def evaluate(
     wanted = {(ep.id, seed) for ep, seed in jobs}
 
     episodes_path = out_dir / "episodes.jsonl"
-    done = [d for d in _read_done(episodes_path) if (d["episode_id"], d["seed"]) in wanted]
+    done = _read_done(episodes_path)
+    try:
+        check_results(done)
+    except DataError as exc:
+        raise DataError(f"{episodes_path}: {exc}; delete the file to re-run") from None
+    done = [d for d in done if (d["episode_id"], d["seed"]) in wanted]
     have = {(d["episode_id"], d["seed"]) for d in done}
     todo = [job for job in jobs if (job[0].id, job[1]) not in have]
 
     metrics_path = out_dir / "metrics.json"
-    if not todo and metrics_path.is_file():  # up to date: nothing to play, nothing to rewrite
-        return EvalResult(json.loads(metrics_path.read_text()), out_dir, agent.name)
+    if todo:
+        with output_errors(episodes_path), episodes_path.open("a") as fh, Bars(progress) as bars:
+            bar = bars.add(f"evaluate {out_dir.name}", len(jobs), len(have))  # the directory the results land in
 
-    with episodes_path.open("a") as fh, Bars(progress) as bars:
-        bar = bars.add(f"evaluate {out_dir.name}", len(jobs), len(have))  # the directory the results land in
+            def on_result(line: dict) -> None:
+                append_line(fh, json.dumps(line, sort_keys=True) + "\n")
+                done.append(line)
+                bars.advance(bar)
 
-        def on_result(line: dict) -> None:
-            fh.write(json.dumps(line, sort_keys=True) + "\n")
-            fh.flush()
-            done.append(line)
-            bars.advance(bar)
+            run_jobs(cfg, agent, todo, on_result)
 
-        run_jobs(cfg, agent, todo, on_result)
-
+    # The requested splits, seeds and episodes only, even where the directory holds more;
+    # metrics.json is rewritten only when it differs (an up-to-date evaluation writes nothing).
     metrics = aggregate(done, seeds)
-    write_metrics(metrics_path, metrics)
+    if not metrics_path.is_file() or metrics_path.read_bytes() != metrics_bytes(metrics):
+        write_metrics(metrics_path, metrics)
     return EvalResult(metrics, out_dir, agent.name)

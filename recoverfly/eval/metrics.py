@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -118,6 +117,10 @@ def aggregate(
     listed seed without results still appears in `per_seed` with n = 0, so it is visible.
     """
     check_results(results)
+    # A fixed order (episode id, seed), not the file's: float sums then do not depend on the
+    # order in which episodes finished, so metrics.json is byte-identical however the
+    # evaluation was interrupted, resumed or spread over workers.
+    results = sorted(results, key=lambda r: (str(r["episode_id"]), int(r["seed"])))
     seed_list = sorted({int(r["seed"]) for r in results}) if seeds is None else [int(s) for s in seeds]
     wanted = set(seed_list)
     by_split: dict[str, list[Mapping[str, Any]]] = {}
@@ -161,6 +164,8 @@ def check_results(results: Sequence[Mapping[str, Any]]) -> None:
         missing = [k for k in RESULT_KEYS if k not in r]
         if missing:
             raise DataError(f"episode result {i}: missing field(s) {', '.join(missing)}")
+        if not isinstance(r["seed"], int):
+            raise DataError(f"episode result {i}: seed {r['seed']!r} is not an integer")
         key = (str(r["episode_id"]), int(r["seed"]))
         if key in seen:
             raise DataError(f"episode {key[0]} seed {key[1]} appears twice")
@@ -173,11 +178,13 @@ def read_jsonl(path: Path) -> list[dict]:
     if not path.is_file():
         raise DataError(f"{path}: file is missing")
     out = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(path.read_bytes().splitlines(), start=1):
         if not line.strip():
             continue
         try:
-            out.append(json.loads(line))
+            out.append(json.loads(line.decode("utf-8")))
+        except UnicodeDecodeError:
+            raise DataError(f"{path}: line {lineno}: not UTF-8 text") from None
         except json.JSONDecodeError as exc:
             raise DataError(f"{path}: line {lineno}: not valid JSON ({exc.msg})") from None
     return out
@@ -199,19 +206,23 @@ def read_metrics(path: Path) -> dict:
     if not path.is_file():
         raise DataError(f"{path}: file is missing")
     try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise DataError(f"{path}: not valid JSON ({exc.msg})") from None
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except ValueError as exc:  # JSON or UTF-8
+        raise DataError(f"{path}: not valid JSON ({getattr(exc, 'msg', None) or exc.__class__.__name__})") from None
     if not isinstance(data, dict):
         raise DataError(f"{path}: expected a JSON object of splits")
     return data
 
 
+def metrics_bytes(metrics: Mapping[str, Any]) -> bytes:
+    """metrics.json's exact content."""
+    return (json.dumps(metrics, indent=2, sort_keys=False) + "\n").encode("utf-8")
+
+
 def write_metrics(path: Path, metrics: Mapping[str, Any]) -> Path:
-    """Write metrics.json atomically (temporary name, then rename)."""
+    """Write metrics.json atomically (temporary name, fsync, rename)."""
+    from recoverfly.io import make_output_dir, write_bytes
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(metrics, indent=2, sort_keys=False) + "\n")
-    os.replace(tmp, path)
-    return path
+    make_output_dir(path.parent)
+    return write_bytes(path, metrics_bytes(metrics))

@@ -172,8 +172,18 @@ def _check_complete(d: Path) -> None:
         raise CheckpointError(f"policy checkpoint {str(d)!r} is incomplete: missing {', '.join(missing)}")
 
 
+def _first_line(exc: BaseException, skip_header: bool = False) -> str:
+    """A library error's gist on one line (torch's size-mismatch report starts with a header)."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()] or [exc.__class__.__name__]
+    return lines[1 if skip_header and len(lines) > 1 else 0][:200]
+
+
 def _load_into(module: torch.nn.Module, state: dict[str, torch.Tensor], d: Path, what: str) -> None:
-    result = module.load_state_dict(state, strict=False)
+    try:
+        result = module.load_state_dict(state, strict=False)
+    except RuntimeError as exc:  # size mismatch: weights of another architecture
+        raise CheckpointError(f"policy checkpoint {str(d)!r}: {what} weights do not fit the model "
+                              f"({_first_line(exc, skip_header=True)})") from None
     if result.missing_keys or result.unexpected_keys:
         names = (result.missing_keys + result.unexpected_keys)[:3]
         raise CheckpointError(f"policy checkpoint {str(d)!r}: {what} weights do not fit the model ({', '.join(names)} ...)")
@@ -204,6 +214,9 @@ def load_policy(directory: str | Path, cfg: Any = None, device: str | torch.devi
         saved_grammar = ActionGrammar.from_dict(json.loads((d / "grammar.json").read_text()))
     except (ValueError, KeyError, TypeError) as exc:
         raise CheckpointError(f"policy checkpoint {str(d)!r}: unreadable metadata ({exc})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("policy"), dict) or "lora" not in meta:
+        missing = [k for k in ("format", "policy", "lora") if not isinstance(meta, dict) or k not in meta]
+        raise CheckpointError(f"{d / 'policy.json'}: damaged (missing {', '.join(missing) or 'policy'}); re-create the checkpoint")
     fmt = meta.get("format")
     if fmt not in (FORMAT, LEGACY_FORMAT):
         raise CheckpointError(f"policy checkpoint {str(d)!r}: format {fmt!r}, expected {FORMAT!r}")
@@ -226,20 +239,28 @@ def load_policy(directory: str | Path, cfg: Any = None, device: str | torch.devi
     if diff:
         k = diff[0]
         raise CheckpointError(f"policy checkpoint {str(d)!r}: policy.{k} = {then.get(k)} there, {now.get(k)} in this config")
-    tokenizer = load_tokenizer(d / "tokenizer" if legacy else d)
+    try:
+        tokenizer = load_tokenizer(d / "tokenizer" if legacy else d)
+    except Exception as exc:  # tokenizers/transformers raise many kinds on a damaged directory
+        raise CheckpointError(f"{d / 'tokenizer' if legacy else d}: cannot load the tokenizer ({_first_line(exc)}); "
+                              "re-create the checkpoint") from None
     grammar = bind_grammar(saved_grammar, tokenizer, cfg.policy.action_tokens)
     if grammar.token_ids != saved_grammar.token_ids:
         raise CheckpointError(f"policy checkpoint {str(d)!r}: tokenizer ids do not match grammar.json")
-    if legacy:
-        backbone_cfg = json.loads((d / "backbone_config.json").read_text())
-        lm_config = AutoConfig.for_model(backbone_cfg.pop("model_type", "llama"), **backbone_cfg)
-    else:
-        lm_config = AutoConfig.from_pretrained(str(d), local_files_only=True)
-    lm_config._attn_implementation = cfg.policy.attn_implementation
     # Built from config (random init, then overwritten) as in training, so the global RNG moves
     # the same way whatever the layout: a LoRA enabled after loading starts from the same draw.
-    vlm = is_vlm_config(lm_config)
-    backbone = vlm_from_config(lm_config) if vlm else AutoModelForCausalLM.from_config(lm_config)
+    config_file = d / ("backbone_config.json" if legacy else "config.json")
+    try:
+        if legacy:
+            backbone_cfg = json.loads((d / "backbone_config.json").read_text())
+            lm_config = AutoConfig.for_model(backbone_cfg.pop("model_type", "llama"), **backbone_cfg)
+        else:
+            lm_config = AutoConfig.from_pretrained(str(d), local_files_only=True)
+        lm_config._attn_implementation = cfg.policy.attn_implementation
+        vlm = is_vlm_config(lm_config)
+        backbone = vlm_from_config(lm_config) if vlm else AutoModelForCausalLM.from_config(lm_config)
+    except Exception as exc:  # an edited model config: transformers' own errors
+        raise CheckpointError(f"{config_file}: cannot build the model ({_first_line(exc)})") from None
     processor = load_image_processor(d / IMAGE_PROCESSOR_DIR) if vlm and (d / IMAGE_PROCESSOR_DIR).is_dir() else None
     dtype = cfg.run.dtype
     policy = VlaPolicy(cfg.policy, tokenizer, grammar, backbone=backbone.to(torch_dtype(dtype)), image_processor=processor,

@@ -314,7 +314,12 @@ def lora_targets(model: nn.Module, lora_cfg: LoraConfig, vlm: bool) -> list[str]
         names = leaves
     else:
         names = [n for n in lora_cfg.target_modules if n in leaves]
-        if not names and tuple(lora_cfg.target_modules) == LoraConfig.model_fields["target_modules"].default:
+        default = tuple(lora_cfg.target_modules) == LoraConfig.model_fields["target_modules"].default
+        unknown = [n for n in lora_cfg.target_modules if n not in leaves]
+        if unknown and names and not default:  # a typo among real names would silently train less
+            raise ConfigError(f"policy.lora.target_modules: {', '.join(unknown)} match no linear layer of the "
+                              f"{model_type} language model; its linear layers: {', '.join(leaves)}")
+        if not names and default:
             names = [n for n in PEFT_DEFAULTS.get(model_type, ()) if n in leaves]
         if not names:
             raise ConfigError(f"policy.lora.target_modules {list(lora_cfg.target_modules)} match no linear layer of the "

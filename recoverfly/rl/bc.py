@@ -20,16 +20,19 @@ from recoverfly.config import RecoverflyConfig
 from recoverfly.data.episodes import Pose
 from recoverfly.data.prepare import load_dataset
 from recoverfly.errors import UserError
+from recoverfly.io import make_output_dir, output_lock
 from recoverfly.policy.checkpoint import save_policy
 from recoverfly.policy.decode import evaluate_actions
 from recoverfly.policy.device import check_device
 from recoverfly.policy.inputs import build_inputs
 from recoverfly.policy.model import build_policy, enable_lora, merge_lora
 from recoverfly.progress import Bars
-from recoverfly.rl.loop import TrainLoop, configure_torch, print_memory_report, seed_everything, state_meta
+from recoverfly.rl.loop import (TrainLoop, check_not_finished_elsewise, check_resumable, configure_torch,
+                                print_memory_report, seed_everything, state_meta)
 from recoverfly.rl.optim import split_params
 from recoverfly.rl.rollout import POLICY_KEYS, policy_obs
-from recoverfly.rl.run_dir import POLICY_DIR, STATE_FILE, is_complete, mark_pretrained, pretrain_dir, pretrain_hash
+from recoverfly.rl.run_dir import (META_FILE, POLICY_DIR, STATE_FILE, is_complete, mark_pretrained, pretrain_dir,
+                                   pretrain_hash)
 from recoverfly.sim.kinematics import wrap_angle
 from recoverfly.sim.objects import COLOURS, SIZES, TRAIN_CATEGORIES, UNSEEN_CATEGORIES
 from recoverfly.sim.prompt import DIRECTION_PHRASES, format_prompt
@@ -160,14 +163,27 @@ def _bc_step(policy, samples, idx, grad: bool):
 
 
 def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = False, progress: bool = True,
-             restart_stale: bool = False) -> Path:
-    """Behaviour-clone the expert; returns the directory holding `policy/` and the BC log."""
-    out = pretrain_dir(cfg, out)
+             restart_stale: bool = False, must_resume: bool = False) -> Path:
+    """Behaviour-clone the expert; returns the directory holding `policy/` and the BC log.
+
+    `must_resume` (the CLI's --resume) refuses to start afresh where there is nothing to resume."""
+    out = make_output_dir(pretrain_dir(cfg, out))
+    with output_lock(out, "pretrain"):
+        return _pretrain(cfg, out, resume or must_resume, progress, restart_stale, must_resume)
+
+
+def _pretrain(cfg: RecoverflyConfig, out: Path, resume: bool, progress: bool, restart_stale: bool,
+              must_resume: bool) -> Path:
+    """`pretrain` with its output directory locked."""
     meta = {"stage": 0, "config": pretrain_hash(cfg)}
     if is_complete(out, meta):
         return out
     if restart_stale and state_meta(out) not in (None, meta):
         (out / STATE_FILE).unlink()
+    if not restart_stale:
+        check_not_finished_elsewise(out, meta, "pretrain", META_FILE)
+    if must_resume:
+        check_resumable(out, "pretrain")
     configure_torch(cfg.run.threads)
     seed_everything(cfg.run.seed)
     dataset = load_dataset(cfg)
@@ -185,7 +201,6 @@ def pretrain(cfg: RecoverflyConfig, out: Path | None = None, resume: bool = Fals
         enable_lora(policy, cfg.policy.lora)
     print_memory_report(policy, cfg.run.device)
     grammar, pad_id = policy.grammar, policy.tokenizer.pad_token_id
-    out.mkdir(parents=True, exist_ok=True)
     cfg.save(out)
 
     with Bars(progress) as bar:

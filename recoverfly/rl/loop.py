@@ -24,6 +24,7 @@ from recoverfly.rl.optim import NonFiniteError, build_optimizer, clip_and_check
 from recoverfly.rl.run_dir import LOG_FILE, STATE_FILE
 from recoverfly.rl.schedule import build_scheduler
 
+UNREADABLE = {"unreadable": True}  # state_meta of a damaged train_state.pt
 
 
 class TrainingDiverged(UserError):
@@ -165,9 +166,13 @@ class TrainLoop:
         if not self.has_state():
             self.truncate_log(0)
             return None
+        saved = state_meta(self.out_dir)
+        if saved == UNREADABLE:
+            raise UserError(f"{self.out_dir / STATE_FILE}: cannot read the resume checkpoint (damaged or not "
+                            "written by recoverfly); delete it to restart")
         if not resume:
             raise UserError(f"{self.out_dir} holds an interrupted {what}: pass --resume to continue it, or delete it")
-        if state_meta(self.out_dir) != meta:
+        if saved != meta:
             raise UserError(f"{self.out_dir}: the interrupted {what} used another config or start policy; "
                             "delete it to restart")
         return self.load_state()
@@ -196,15 +201,34 @@ class TrainLoop:
         return state["extra"]
 
 
+def check_resumable(out_dir: Path, what: str) -> None:
+    """`--resume` asks to continue a run: refuse it where there is none to continue."""
+    if not (Path(out_dir) / STATE_FILE).is_file():
+        raise UserError(f"{out_dir}: nothing to resume (no interrupted {what} there, no {STATE_FILE}); "
+                        "run without --resume to start it")
+
+
+def check_not_finished_elsewise(out_dir: Path, meta: dict, what: str, meta_file: str) -> None:
+    """A finished run made with another config or start policy is not "interrupted": say so."""
+    path = Path(out_dir) / meta_file
+    try:
+        done = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return
+    if isinstance(done, dict) and done.get("complete") is True and any(done.get(k) != v for k, v in meta.items()):
+        raise UserError(f"{out_dir} holds a finished {what} made with another config or start policy: "
+                        "delete it or choose another --out")
+
+
 def state_meta(out_dir: Path) -> dict | None:
-    """The meta of an interrupted run in `out_dir`, or None."""
+    """The meta of an interrupted run in `out_dir`, or None (UNREADABLE if damaged)."""
     path = Path(out_dir) / STATE_FILE
     if not path.is_file():
         return None
     try:
         return torch.load(path, weights_only=False)["extra"]["meta"]
     except Exception:
-        return {"unreadable": True}
+        return UNREADABLE
 
 
 def _summary_writer_class():

@@ -130,7 +130,8 @@ def test_rerun_is_a_noop_and_force_rebuilds(built, monkeypatch):
     prepare_data(cfg, force=True, progress=False)
     assert calls == list(SPLITS)
     assert path.stat().st_mtime_ns != before
-    assert not [p for p in root.iterdir() if p.name.startswith(".")]  # no temporary leftovers
+    # no temporary leftovers (the hidden .a.lock stays: the directory's lock file)
+    assert not [p for p in root.iterdir() if p.name.startswith(".") and p.name != ".a.lock"]
     load_dataset(cfg)
 
 
@@ -254,3 +255,65 @@ def test_a_dataset_without_val_still_loads_and_prepare_data_adds_it(built, tmp_p
     train = (dst / "train.jsonl").read_bytes()
     prepare_data(cfg, progress=False)  # not up to date without val: written again, val added
     assert load_dataset(cfg).split("val") and (dst / "train.jsonl").read_bytes() == train
+
+
+@pytest.mark.parametrize("force", [False, True])
+def test_a_directory_that_is_not_a_dataset_is_never_replaced(tmp_path, force):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    with pytest.raises(DataError, match="not a recoverfly dataset .*notes.txt.*even with --force"):
+        prepare_data(_cfg(out), force=force, progress=False)
+    assert (out / "notes.txt").read_text() == "keep me" and [p.name for p in out.iterdir()] == ["notes.txt"]
+    assert not [p for p in tmp_path.iterdir() if p.name != "mine" and p.name != ".mine.lock"]
+
+
+def test_a_file_as_out_is_refused_and_kept(tmp_path):
+    out = tmp_path / "file"
+    out.write_text("keep me")
+    with pytest.raises(DataError, match="is a file"):
+        prepare_data(_cfg(out), progress=False)
+    assert out.read_text() == "keep me"
+
+
+def test_an_empty_directory_takes_the_dataset(tmp_path):
+    out = tmp_path / "empty"
+    out.mkdir()
+    prepare_data(_cfg(out), progress=False)
+    load_dataset(_cfg(out))
+
+
+def _damage_manifest(root, change):
+    manifest = json.loads((root / "manifest.json").read_text())
+    change(manifest)
+    (root / "manifest.json").write_text(json.dumps(manifest))
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda m: m["splits"]["train"].pop("sha256"), "split 'train': field 'sha256' is missing"),
+    (lambda m: m["splits"]["train"].update(count="3"), "field 'count' is not a int"),
+    (lambda m: m.update(splits=["train"]), "'splits' is a list, not a mapping"),
+    (lambda m: m["splits"].update({"train": 7}), "split 'train': not a mapping"),
+])
+def test_a_damaged_manifest_entry_is_one_line(built, tmp_path, damage, message):
+    import shutil
+
+    cfg, root = built
+    copy = tmp_path / "copy"
+    shutil.copytree(root / "a", copy)
+    _damage_manifest(copy, damage)
+    with pytest.raises(DataError, match=message):
+        load_dataset(_cfg(copy))
+
+
+@pytest.mark.parametrize("name", ["train.jsonl", "manifest.json"])
+def test_non_utf8_bytes_are_one_line(built, tmp_path, name):
+    import shutil
+
+    cfg, root = built
+    copy = tmp_path / "copy"
+    shutil.copytree(root / "a", copy)
+    data = (copy / name).read_bytes()
+    (copy / name).write_bytes(data[:40] + b"\xff\xfe" + data[42:])
+    with pytest.raises(DataError, match=f"{name}.*(not UTF-8|not a valid manifest)"):
+        load_dataset(_cfg(copy))
