@@ -126,9 +126,9 @@ def run_jobs(
             finished = {slot: current.get(slot) for slot in slots}
             flying = {slot: paths[slot] for slot in slots}  # an auto-reset gives the slot a new list
             observations, _, _, _, infos = venv.step(actions)
-            for slot in slots:
+            for slot in slots:  # a worker crash is invisible here: VectorEnv replays its episodes
                 info = infos[slot]
-                if "episode" in info:  # recorded first: a worker may die during the auto-reset
+                if "episode" in info:
                     path = flying[slot]
                     path.append(_xyz(info["final_info"]["position"]))
                     line = result_line(finished[slot], info["episode"], info["final_info"])
@@ -138,11 +138,7 @@ def run_jobs(
                         watch(finished[slot], info["final_observation"], path, True)
                     on_result(line)
                     played += 1
-                if info.get("restarted"):  # the slot's current episode starts over
-                    job = current[slot]
-                    if job is not None:
-                        start(slot, job)
-                elif "episode" not in info:
+                else:
                     paths[slot].append(_xyz(info["position"]))
                 if watch is not None and observations[slot] is not None:
                     watch(current[slot], observations[slot], paths[slot], False)

@@ -194,11 +194,7 @@ class Collector:
             steps["n"] += len(slots)
             steps["rounds"] += 1
             for slot in slots:
-                info, flight = infos[slot], self._flights[slot]
-                if info.get("restarted") and "episode" not in info:
-                    # the worker died mid-episode: the episode is re-run from its start
-                    self._flights[slot] = _Flight(flight.task, flight.replay)
-                    continue
+                info, flight = infos[slot], self._flights[slot]  # (a worker crash is replayed away)
                 row = flight.traj[-1]
                 reward = float(rewards[slot])
                 buf.rewards[row] = reward

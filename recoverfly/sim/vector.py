@@ -6,9 +6,10 @@ is the first one of the slot's next episode from `episode_source(i)` (or None: t
 
 Workers (`num_workers > 0`) are 'spawn' processes, each holding a contiguous share of the
 slots and talking over a pipe; the camera images come back through shared memory
-(`ObsBuffer`). A worker that dies is restarted and every episode it was running is re-run from
-its start: that slot's observation is the episode's first observation again and
-`infos[i]["restarted"] = True` (the caller discards the partial trajectory). Nothing is dropped.
+(`ObsBuffer`). A worker that dies is restarted and each episode it was running is put back
+where it was by replaying the actions taken so far (the sim is deterministic, as `restore`
+uses on resume); the command it died in is then sent again. A crash is invisible in the
+results: every observation, reward and info equals those of the run without it.
 
 Each slot's env comes from `env_factory()` (default: a `UavVlnEnv` over PyBullet with the given
 scene lookup, object builder and episode rules), so the same vector runs any simulator backend.
@@ -243,6 +244,7 @@ class VectorEnv:
         self.episode_source = episode_source
         self.max_restarts = max_restarts
         self.episodes: list[EpisodeRecord | None] = [None] * num_envs
+        self._actions: list[list] = [[] for _ in range(num_envs)]  # each slot's episode so far
         self.restarts = 0
         if env_factory is None:
             env_factory = functools.partial(UavVlnEnv, cfg, scene_lookup, object_builder, rules=rules)
@@ -278,43 +280,36 @@ class VectorEnv:
         parts = self._by_backend(payload)
         return parts, {b: self._send(b, cmd, part) for b, part in parts.items()}
 
-    def _receive(self, b: int, sent: bool) -> tuple[dict[int, Any], set[int]]:
-        """Backend b's results; if it crashed, it is restarted and all its active episodes
-        re-run from their start (their results are then (obs, info) of the reset; the slots
-        come back in the set)."""
+    def _receive(self, b: int, sent: bool, cmd: str, part: dict[int, Any]) -> dict[int, Any]:
+        """Backend b's results of `cmd`; if it crashed, it is restarted, its active episodes are
+        replayed to where they were before `cmd`, and `cmd` is sent again."""
         if sent:
             try:
-                return self._backends[b].collect(), set()
+                return self._backends[b].collect()
             except ConnectionError:
                 pass
-        out = self._recover(b)
-        return out, set(out)
-
-    def _run(self, cmd: str, payload: dict[int, Any]) -> tuple[dict[int, Any], set[int]]:
-        """Send `cmd` for the given slots to their backends at once and gather the results."""
-        parts, sent = self._send_all(cmd, payload)
-        results: dict[int, Any] = {}
-        restarted: set[int] = set()
-        for b in parts:
-            out, again = self._receive(b, sent[b])
-            results.update(out)
-            restarted.update(again)
-        return results, restarted
-
-    def _recover(self, b: int) -> dict[int, Any]:
         be = self._backends[b]
         for _ in range(self.max_restarts):
             self.restarts += 1
             be.restart()
-            active = {s: self.episodes[s] for s in be.slots if self.episodes[s] is not None}
-            if not active:
-                return {}
+            flights = {s: (self.episodes[s], list(self._actions[s])) for s in be.slots if self.episodes[s] is not None}
             try:
-                be.submit("reset", active)
+                if flights:
+                    be.submit("replay", flights)
+                    be.collect()
+                be.submit(cmd, part)
                 return be.collect()
             except ConnectionError:
                 continue
         raise WorkerCrashed(f"env worker for slots {be.slots} died {self.max_restarts} times in a row")
+
+    def _run(self, cmd: str, payload: dict[int, Any]) -> dict[int, Any]:
+        """Send `cmd` for the given slots to their backends at once and gather the results."""
+        parts, sent = self._send_all(cmd, payload)
+        results: dict[int, Any] = {}
+        for b, part in parts.items():
+            results.update(self._receive(b, sent[b], cmd, part))
+        return results
 
     # -- API -------------------------------------------------------------------------------
     def spin(self, seconds_per_slot: float) -> None:
@@ -334,24 +329,18 @@ class VectorEnv:
     def reset(self) -> list[dict | None]:
         """Ask `episode_source` for every slot and reset; None for an idle slot."""
         self.episodes = [self.episode_source(i) for i in range(self.num_envs)]
-        results, _ = self._run("reset", {i: ep for i, ep in enumerate(self.episodes) if ep is not None})
+        self._actions = [[] for _ in range(self.num_envs)]
+        results = self._run("reset", {i: ep for i, ep in enumerate(self.episodes) if ep is not None})
         return [results[i][0] if i in results else None for i in range(self.num_envs)]
 
     def restore(self, flights: dict[int, tuple[EpisodeRecord, list]]) -> list[dict | None]:
         """Put each given slot back into its episode after the actions taken so far (the sim is
         deterministic, so re-applying them reproduces the state); the other slots idle. Returns
-        the slots' current observations, as `reset` does. A worker that dies while replaying is
-        restarted and the replay sent again."""
+        the slots' current observations, as `reset` does."""
         self.episodes = [flights[i][0] if i in flights else None for i in range(self.num_envs)]
-        obs: dict[int, Any] = {}
-        todo = dict(flights)
-        for _ in range(self.max_restarts + 1):
-            results, restarted = self._run("replay", todo)
-            obs.update({i: r[0] for i, r in results.items() if i not in restarted})
-            todo = {i: todo[i] for i in restarted if i in todo}
-            if not todo:
-                return [obs.get(i) for i in range(self.num_envs)]
-        raise WorkerCrashed(f"env workers kept dying while replaying slots {sorted(todo)}")
+        self._actions = [list(flights[i][1]) if i in flights else [] for i in range(self.num_envs)]
+        results = self._run("replay", dict(flights))
+        return [results[i][0] if i in results else None for i in range(self.num_envs)]
 
     def trace(self, jobs: list[tuple[EpisodeRecord, list]], keys: tuple[str, ...], costs: list[float] | None = None,
               per_slot: int = 4, progress: Callable[[int], None] | None = None) -> list[list[dict]]:
@@ -409,31 +398,23 @@ class VectorEnv:
             payload[i] = a
         parts, sent = self._send_all("step", payload)
         resets: dict[int, tuple[dict[int, EpisodeRecord], bool]] = {}
-        for b in parts:
-            results, restarted = self._receive(b, sent[b])
-            pending = self._finish(results, restarted, out)
+        for b, part in parts.items():
+            pending = self._finish(self._receive(b, sent[b], "step", part), part, out)
             if pending:
                 resets[b] = (pending, self._send(b, "reset", pending))
         for b, (pending, ok) in resets.items():
-            results, restarted = self._receive(b, ok)
-            for i, (o, info) in results.items():
+            for i, (o, info) in self._receive(b, ok, "reset", pending).items():
                 out.obs[i] = o
-                if i in restarted:
-                    out.infos[i]["restarted"] = True
-                if i in pending:
-                    out.infos[i]["reset_info"] = info
+                out.infos[i]["reset_info"] = info
         return out.obs, out.rewards, out.term, out.trunc, out.infos
 
-    def _finish(self, results: dict[int, Any], restarted: set[int], out: "_StepResult") -> dict[int, EpisodeRecord]:
+    def _finish(self, results: dict[int, Any], actions: dict[int, Any], out: "_StepResult") -> dict[int, EpisodeRecord]:
         """Record one backend's step results; returns the next episodes of its finished slots."""
         pending: dict[int, EpisodeRecord] = {}
         for i in sorted(results):
-            res = results[i]
-            if i in restarted:
-                out.obs[i], out.infos[i] = res[0], dict(res[1], restarted=True)
-                continue
-            o, r, te, tr, info = res
+            o, r, te, tr, info = results[i]
             out.obs[i], out.rewards[i], out.term[i], out.trunc[i], out.infos[i] = o, r, te, tr, dict(info)
+            self._actions[i].append(actions[i])  # what a restarted worker replays
             if te or tr:
                 ep = self.episodes[i]
                 out.infos[i]["final_observation"] = o
@@ -441,6 +422,7 @@ class VectorEnv:
                 out.infos[i]["episode"] = episode_summary(ep, info, bool(te))
                 nxt = self.episode_source(i)
                 self.episodes[i] = nxt
+                self._actions[i] = []
                 out.obs[i] = None
                 if nxt is not None:
                     pending[i] = nxt

@@ -13,7 +13,9 @@ runner = CliRunner()
 
 
 def mtimes(run_dir):
-    return {str(p.relative_to(run_dir)): p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file()}
+    """Every output file's mtime (not the lock files: each run writes its pid there)."""
+    return {str(p.relative_to(run_dir)): p.stat().st_mtime_ns for p in run_dir.rglob("*")
+            if p.is_file() and not p.name.endswith(".lock")}
 
 
 def pipeline(run_dir, *extra):

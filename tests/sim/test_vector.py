@@ -1,4 +1,4 @@
-"""VectorEnv: same-step auto-reset, idle slots, in-process == worker results, crash restart."""
+"""VectorEnv: same-step auto-reset, idle slots, in-process == worker results, a crash replayed away."""
 
 import os
 
@@ -55,13 +55,17 @@ def _images(obs):
     return None if obs is None else {k: obs[k].copy() for k in IMAGES}
 
 
-def _script(vec, n_steps):
+def _script(vec, n_steps, kill_at=None):
     """Fixed actions; returns everything observable (rewards, flags, episodes, every image of
-    every observation, including the final observation of a slot that reset in the same step)."""
+    every observation, including the final observation of a slot that reset in the same step).
+    `kill_at`: before that step, worker 0 is killed (kill -9)."""
     trace = []
     obs = vec.reset()
     trace.append([_images(o) for o in obs])
     for k in range(n_steps):
+        if k == kill_at:
+            vec._backends[0].proc.kill()
+            vec._backends[0].proc.join()
         actions = [act(1.0 + 0.5 * i, 0.2 * (k % 3 - 1), 0.1 * i) if obs[i] is not None else None
                    for i in range(vec.num_envs)]
         obs, rew, te, tr, infos = vec.step(actions)
@@ -92,25 +96,12 @@ def test_workers_match_in_process_and_a_killed_worker_is_restarted():
     with VectorEnv(CFG, 3, 2, queues(eps), fixture_scene, fixture_object) as vec:
         _assert_same(ref, _script(vec, 14))
 
-    # Kill the worker holding slots 0 and 1 mid-episode: both episodes re-run from their start.
-    with VectorEnv(CFG, 3, 2, queues(eps), fixture_scene, fixture_object) as vec:
-        obs = vec.reset()
-        vec.step([act(1.0), act(1.0), act(1.0)])
-        vec._backends[0].proc.kill()
-        vec._backends[0].proc.join()
-        obs, rew, te, tr, infos = vec.step([act(1.0), act(1.0), act(1.0)])
-        assert infos[0]["restarted"] and infos[1]["restarted"] and "restarted" not in infos[2]
-        assert obs[0]["pose"].tolist() == pytest.approx([5.0, 5.0, 12.0, 1.0])  # EP_B's start again
-        assert infos[0]["step"] == 0 and vec.restarts == 1
-        finished = []
-        for _ in range(20):
-            actions = [act(1.0) if o is not None else None for o in obs]
-            if all(a is None for a in actions):
-                break
-            obs, rew, te, tr, infos = vec.step(actions)
-            finished += [i["episode"]["id"] for i in infos if "episode" in i]
-        # nothing dropped: every slot's two episodes run to their end exactly once
-        assert sorted(finished) == ["a", "a", "b", "b", "c", "c"]
+    # Kill the worker holding slots 0 and 1 mid-episode, at several points: it is restarted, its
+    # episodes replayed to where they were, and every result equals the run without the kill.
+    for kill_at in (1, 4, 9):
+        with VectorEnv(CFG, 3, 2, queues(eps), fixture_scene, fixture_object) as vec:
+            _assert_same(ref, _script(vec, 14, kill_at=kill_at))
+            assert vec.restarts == 1
 
 
 def _crashing_builder(rec):
@@ -189,7 +180,7 @@ def test_auto_resets_ask_the_episode_source_in_slot_order():
             assert all(o["pose"].tolist() == pytest.approx([5.0, 5.0, 12.0, 1.0]) for o in obs)
 
 
-def test_a_worker_dying_in_its_auto_reset_reruns_its_episodes_and_spares_the_other(tmp_path):
+def test_a_worker_dying_in_its_auto_reset_replays_its_episodes_and_spares_the_other(tmp_path):
     bad = fixture_episode(target=(66.6, 0.0, 0.0), episode_id="bad")
 
     def source(slot, q=queues([[EP_A, bad], [EP_B, EP_B], [EP_A, EP_A], [EP_B]])):
@@ -200,12 +191,16 @@ def test_a_worker_dying_in_its_auto_reset_reruns_its_episodes_and_spares_the_oth
         obs, _, te, _, infos = vec.step([act(land=1), act(1.0), act(land=1), act(1.0)])
         assert te.tolist() == [True, False, True, False]
         # worker 0 (slots 0, 1) died resetting slot 0 into `bad` and was restarted once: slot 0
-        # starts `bad`, slot 1 re-runs B from its start; worker 1 (slots 2, 3) is untouched
+        # starts `bad`, slot 1 is back where its step took it; worker 1 (slots 2, 3) is untouched
         assert vec.restarts == 1 and infos[0]["episode"]["id"] == "a"
-        assert infos[1]["restarted"] and obs[1]["pose"].tolist() == pytest.approx([5.0, 5.0, 12.0, 1.0])
+        assert infos[1]["step"] == 1 and obs[1]["pose"].tolist() != pytest.approx([5.0, 5.0, 12.0, 1.0])
         assert obs[0]["pose"].tolist() == [0.0, 0.0, 10.0, 0.0] and infos[0]["reset_info"]["step"] == 0
-        assert "restarted" not in infos[2] and "restarted" not in infos[3]
         assert infos[2]["reset_info"]["step"] == 0 and infos[3]["step"] == 1
+        moved = obs[1]["pose"].tolist()
+    with VectorEnv(CFG, 4, 0, queues([[EP_A], [EP_B], [EP_A], [EP_B]]), fixture_scene, fixture_object) as vec:
+        vec.reset()
+        obs, *_ = vec.step([act(land=1), act(1.0), act(land=1), act(1.0)])
+        assert obs[1]["pose"].tolist() == moved  # as if no worker had died
 
 
 @pytest.mark.parametrize("workers", [0, 1])
