@@ -311,6 +311,22 @@ def report_cmd(
         typer.echo(str(p))
 
 
+@app.command("doctor")
+@user_errors
+def doctor_cmd(run_dir: Path = typer.Argument(..., help="run directory to check (e.g. runs/tiny)")) -> None:
+    """Validate a run directory: dataset checksums, checkpoints load, evaluations complete.
+
+    One line per problem on stdout; exit code 2 if there is any."""
+    from recoverfly.doctor import doctor
+
+    problems, checked = doctor(run_dir)
+    for line in problems:
+        typer.echo(line)
+    if problems:
+        raise typer.Exit(code=2)
+    typer.echo(f"{run_dir}: ok ({checked} outputs checked)")
+
+
 # -- benchmarks ------------------------------------------------------------------------
 
 @bench_app.command("env")

@@ -278,43 +278,70 @@ class Dataset:
 def load_dataset(cfg, path: Path | None = None) -> Dataset:
     """Load and check the dataset: config hash, every file's sha256, then every line."""
     path = Path(path) if path is not None else Path(cfg.data_dir)
-    mpath = path / MANIFEST
+    manifest = read_manifest(path)
+    built_with, want = manifest["config_hash"], config_hash(cfg)
+    if built_with != want:
+        raise DataError(f"{path} was built with another config (data hash {built_with}, this config {want}); "
+                        "run `recoverfly prepare-data --force` to rebuild it for this config")
+    # a dataset written before val existed: everything else still loads
+    return Dataset(path, manifest, {split: read_split(path, manifest, split) for split in SPLITS
+                                    if split != "val" or split in manifest["splits"]})
+
+
+def read_manifest(path: Path) -> dict[str, Any]:
+    """The manifest of the dataset at `path`, its shape checked."""
+    mpath = Path(path) / MANIFEST
     if not mpath.is_file():
         raise MissingPrerequisite(f"no dataset at {path} ({MANIFEST} is missing): run `recoverfly prepare-data` first")
     try:
         manifest = json.loads(mpath.read_bytes().decode("utf-8"))
         splits = manifest["splits"]
-        built_with = manifest["config_hash"]
+        manifest["config_hash"]
     except (ValueError, KeyError, TypeError) as exc:
         raise DataError(f"{mpath}: not a valid manifest ({exc.__class__.__name__}: {exc})") from None
     if not isinstance(splits, dict):
         raise DataError(f"{mpath}: not a valid manifest ('splits' is a {type(splits).__name__}, not a mapping); "
                         "run `recoverfly prepare-data --force`")
-    want = config_hash(cfg)
-    if built_with != want:
-        raise DataError(f"{path} was built with another config (data hash {built_with}, this config {want}); "
-                        "run `recoverfly prepare-data --force` to rebuild it for this config")
-    episodes: dict[str, list[EpisodeRecord]] = {}
+    return manifest
+
+
+def read_split(path: Path, manifest: dict[str, Any], split: str) -> list[EpisodeRecord]:
+    """One split's episodes, checked against the manifest (sha256, count, every line)."""
+    mpath = Path(path) / MANIFEST
+    if split not in manifest["splits"]:
+        raise DataError(f"{mpath}: split {split!r} is missing from the manifest")
+    entry = manifest["splits"][split]
+    _check_entry(mpath, split, entry)
+    fpath = Path(path) / entry["file"]
+    if not fpath.is_file():
+        raise DataError(f"{fpath}: dataset file is missing; run `recoverfly prepare-data --force`")
+    if _sha256(fpath) != entry["sha256"]:
+        _explain_mismatch(fpath, entry)
+    recs = read_episodes(fpath)
+    if len(recs) != entry["count"]:
+        raise DataError(f"{fpath}: {len(recs)} episodes, the manifest lists {entry['count']}")
+    for lineno, r in enumerate(recs, start=1):
+        if r.split != split:
+            raise DataError(f"{fpath}: line {lineno}: split {r.split!r} in the {split} file")
+    return recs
+
+
+def verify_dataset(path: Path) -> list[str]:
+    """Every problem of the dataset at `path` (manifest, checksums, lines), one line each;
+    the config hash is not checked (`recoverfly doctor` has no config to compare with)."""
+    try:
+        manifest = read_manifest(path)
+    except DataError as exc:
+        return [str(exc)]
+    problems = []
     for split in SPLITS:
-        if split == "val" and split not in splits:
-            continue  # a dataset written before val existed: everything else still loads
-        if split not in splits:
-            raise DataError(f"{mpath}: split {split!r} is missing from the manifest")
-        entry = splits[split]
-        _check_entry(mpath, split, entry)
-        fpath = path / entry["file"]
-        if not fpath.is_file():
-            raise DataError(f"{fpath}: dataset file is missing; run `recoverfly prepare-data --force`")
-        if _sha256(fpath) != entry["sha256"]:
-            _explain_mismatch(fpath, entry)
-        recs = read_episodes(fpath)
-        if len(recs) != entry["count"]:
-            raise DataError(f"{fpath}: {len(recs)} episodes, the manifest lists {entry['count']}")
-        for lineno, r in enumerate(recs, start=1):
-            if r.split != split:
-                raise DataError(f"{fpath}: line {lineno}: split {r.split!r} in the {split} file")
-        episodes[split] = recs
-    return Dataset(path, manifest, episodes)
+        if split == "val" and split not in manifest["splits"]:
+            continue  # a dataset written before val existed
+        try:
+            read_split(path, manifest, split)
+        except DataError as exc:
+            problems.append(str(exc))
+    return problems
 
 
 MANIFEST_ENTRY = {"file": str, "count": int, "sha256": str, "line_sha256": list}

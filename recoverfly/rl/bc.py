@@ -27,8 +27,8 @@ from recoverfly.policy.device import check_device
 from recoverfly.policy.inputs import build_inputs
 from recoverfly.policy.model import build_policy, enable_lora, merge_lora
 from recoverfly.progress import Bars
-from recoverfly.rl.loop import (TrainLoop, check_not_finished_elsewise, check_resumable, configure_torch,
-                                print_memory_report, seed_everything, state_meta)
+from recoverfly.rl.loop import (TrainLoop, check_not_finished_elsewise, check_resumable, check_state_readable,
+                                configure_torch, print_memory_report, seed_everything, state_meta)
 from recoverfly.rl.optim import split_params
 from recoverfly.rl.rollout import POLICY_KEYS, policy_obs
 from recoverfly.rl.run_dir import (META_FILE, POLICY_DIR, STATE_FILE, is_complete, mark_pretrained, pretrain_dir,
@@ -184,6 +184,8 @@ def _pretrain(cfg: RecoverflyConfig, out: Path, resume: bool, progress: bool, re
         check_not_finished_elsewise(out, meta, "pretrain", META_FILE)
     if must_resume:
         check_resumable(out, "pretrain")
+    if not restart_stale:
+        check_state_readable(out)
     configure_torch(cfg.run.threads)
     seed_everything(cfg.run.seed)
     dataset = load_dataset(cfg)

@@ -166,10 +166,8 @@ class TrainLoop:
         if not self.has_state():
             self.truncate_log(0)
             return None
+        check_state_readable(self.out_dir)
         saved = state_meta(self.out_dir)
-        if saved == UNREADABLE:
-            raise UserError(f"{self.out_dir / STATE_FILE}: cannot read the resume checkpoint (damaged or not "
-                            "written by recoverfly); delete it to restart")
         if not resume:
             raise UserError(f"{self.out_dir} holds an interrupted {what}: pass --resume to continue it, or delete it")
         if saved != meta:
@@ -199,6 +197,13 @@ class TrainLoop:
             torch.cuda.set_rng_state_all(state["cuda_rng"])
         self.truncate_log(state["log_lines"])
         return state["extra"]
+
+
+def check_state_readable(out_dir: Path) -> None:
+    """A damaged train_state.pt is named as such (not as "another config")."""
+    if state_meta(out_dir) == UNREADABLE:
+        raise UserError(f"{Path(out_dir) / STATE_FILE}: cannot read the resume checkpoint (damaged or not "
+                        "written by recoverfly); delete it to restart")
 
 
 def check_resumable(out_dir: Path, what: str) -> None:
