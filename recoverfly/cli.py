@@ -162,7 +162,7 @@ def _train(stage: int, config, set_, init, out, resume) -> None:
     if stage not in (1, 2):
         raise UserError(f"--stage {stage}: allowed values are 1 and 2")
     cfg = _load(config, set_)
-    path = train_stage(cfg, stage=stage, init=init, out=out, resume=resume)
+    path = train_stage(cfg, stage=stage, init=init, out=out, must_resume=resume)
     typer.echo(f"stage {stage} policy: {path}")
 
 

@@ -27,6 +27,7 @@ from recoverfly.policy.device import check_device
 from recoverfly.policy.inputs import build_inputs
 from recoverfly.policy.model import build_policy, enable_lora, merge_lora
 from recoverfly.progress import Bars
+from recoverfly.rl.guard import check_weights
 from recoverfly.rl.loop import (TrainLoop, check_not_finished_elsewise, check_resumable, check_state_readable,
                                 configure_torch, print_memory_report, seed_everything, state_meta)
 from recoverfly.rl.optim import split_params
@@ -230,6 +231,7 @@ def _pretrain(cfg: RecoverflyConfig, out: Path, resume: bool, progress: bool, re
             t0 = time.perf_counter()
             losses, accs, grad_norm = bc_epoch(policy, fit, loop, cfg.bc.batch_size, gen, on_step=lambda loss, acc:
                                                bar.advance(train_task, info=f"loss {loss:.3f} acc {acc:.2f}"))
+            check_weights(policy, f"in BC epoch {epoch + 1}")  # before this epoch's state is saved
             val_loss, val_acc = _evaluate(policy, val, cfg.bc.batch_size)
             record = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "token_acc": float(np.mean(accs)),
                       "val_loss": val_loss, "val_token_acc": val_acc, "grad_norm": grad_norm,

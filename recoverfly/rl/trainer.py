@@ -26,11 +26,14 @@ from recoverfly.errors import UserError
 from recoverfly.progress import Bars
 from recoverfly.rl import log_keys as K
 from recoverfly.rl.distributed import init_distributed
-from recoverfly.rl.loop import TrainLoop, configure_torch, print_memory_report, seed_everything, state_meta
+from recoverfly.io import make_output_dir, output_lock
+from recoverfly.rl.guard import check_update
+from recoverfly.rl.loop import (TrainLoop, check_not_finished_elsewise, check_resumable, check_state_readable,
+                                configure_torch, print_memory_report, seed_everything, state_meta)
 from recoverfly.rl.reference import reference_fn
 from recoverfly.rl.rollout import Collector, event_counts, mean_or_zero, sorted_counts, step_event_counts
-from recoverfly.rl.run_dir import (CHECKPOINT_DIR, POLICY_DIR, POOL_FILE, clear_stage, finish_meta, fingerprint,
-                                   is_complete, resolve_checkpoint, stage_dirs, stage_hash)
+from recoverfly.rl.run_dir import (CHECKPOINT_DIR, META_FILE, POLICY_DIR, POOL_FILE, clear_stage, finish_meta,
+                                   fingerprint, is_complete, resolve_checkpoint, stage_dirs, stage_hash)
 
 class TaskSource:
     """Fresh tasks from the scene sampler, replays from the failure pool, mixed at ratio eta.
@@ -141,8 +144,20 @@ def prepare_finetune(policy, cfg: RecoverflyConfig) -> None:
 
 def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out: Path | None = None,
                 resume: bool = False, stop_after: int | None = None, progress: bool = True, venv_factory=None,
-                restart_stale: bool = False) -> Path:
-    """Train one stage; returns the stage directory (holding `policy/`, log.jsonl, replay_pool.json)."""
+                restart_stale: bool = False, must_resume: bool = False) -> Path:
+    """Train one stage; returns the stage directory (holding `policy/`, log.jsonl, replay_pool.json).
+
+    `must_resume` (the CLI's --resume) refuses to start afresh where there is nothing to resume."""
+    out_dir = make_output_dir(stage_dirs(cfg, stage, init, out)[1])
+    with output_lock(out_dir, f"train --stage {stage}"):
+        return _train_stage(cfg, stage, init, out_dir, resume or must_resume, stop_after, progress, venv_factory,
+                            restart_stale, must_resume)
+
+
+def _train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None, out: Path, resume: bool,
+                 stop_after: int | None, progress: bool, venv_factory, restart_stale: bool,
+                 must_resume: bool) -> Path:
+    """`train_stage` with its output directory locked."""
     from recoverfly.data.prepare import load_dataset
     from recoverfly.policy.checkpoint import load_policy, save_policy
     from recoverfly.rl.optim import split_params
@@ -160,6 +175,11 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
         return out
     if restart_stale and state_meta(out) not in (None, meta):
         clear_stage(out)
+    if not restart_stale:
+        check_not_finished_elsewise(out, meta, f"stage-{stage} run", META_FILE)
+        check_state_readable(out)
+    if must_resume:
+        check_resumable(out, f"stage-{stage} run")
     dist = init_distributed(cfg.run.device)
     configure_torch(cfg.run.threads)
     out.mkdir(parents=True, exist_ok=True)
@@ -232,6 +252,7 @@ def train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None = None, out
                 _even_out(rollout, dist)
                 metrics = ppo_update(policy, rollout.buffer, cfg, loop, torch_gen, reference,
                                      world_size=dist.world_size, value_only=epoch < cfg.ppo.critic_warmup_epochs)
+                check_update(policy, rollout.buffer, cfg.ppo.temperature, f"in update {epoch + 1}")  # before saving
                 record = {
                     K.UPDATE: epoch + 1, K.STAGE: stage, K.ENV_STEPS: len(rollout) * dist.world_size,
                     K.EPISODES: len(outcomes), K.MEAN_RETURN: mean_or_zero(o.ret for o in outcomes),

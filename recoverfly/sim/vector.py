@@ -365,9 +365,9 @@ class VectorEnv:
                     load[slot] += costs[j]
                     placed[slot].append(j)
                 payload = {s: ([jobs[j] for j in js], keys) for s, js in placed.items() if js}
-                got, restarted = self._run("trace", payload)
+                got = self._run("trace", payload)  # a crashed worker is restarted and asked again
                 for s, js in placed.items():
-                    if js and s in got and s not in restarted:
+                    if js and s in got:
                         for j, res in zip(js, got[s], strict=True):
                             results[j] = res
                 todo = [j for j in todo if results[j] is None]

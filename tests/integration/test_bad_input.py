@@ -141,7 +141,7 @@ def test_a_damaged_metrics_json_is_rebuilt_from_the_episodes(tiny_run, tmp_path)
 
 # -- output paths --------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("command", ["evaluate", "pretrain", "report", "prepare-data"])
+@pytest.mark.parametrize("command", ["evaluate", "pretrain", "train", "report", "prepare-data"])
 def test_out_that_is_a_regular_file_is_one_line(tiny_run, tmp_path, command):
     overrides, cfg = tiny_run
     out = tmp_path / "a-file"
@@ -230,7 +230,7 @@ def test_an_empty_config_name_is_one_line():
 
 # -- --resume, and messages that said the wrong thing ----------------------------------------------
 
-@pytest.mark.parametrize("command", [["pretrain"]])
+@pytest.mark.parametrize("command", [["pretrain"], ["train", "--stage", 1]])
 def test_resume_with_nothing_to_resume_is_one_line(tiny_run, tmp_path, command):
     overrides, cfg = tiny_run
     out = tmp_path / "nothing"
@@ -259,7 +259,7 @@ def test_an_unreadable_train_state_is_called_unreadable(tiny_run, tmp_path):
 
 COMMANDS = [["config", "show"], ["prepare-data"], ["pretrain"], ["train", "--stage", "1"], ["train-stage1"],
             ["train-stage2"], ["evaluate"], ["pipeline"], ["study", "--study", "ppo"], ["report", "main"],
-            ["bench", "env"], ["bench", "policy"], ["bench", "train"]]
+            ["bench", "env"], ["bench", "policy"], ["bench", "train"], ["bench", "pretrain"], ["doctor", "."]]
 
 
 @pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c))
