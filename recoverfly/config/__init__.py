@@ -9,7 +9,6 @@ from __future__ import annotations
 import difflib
 import hashlib
 import json
-import re
 from pathlib import Path
 from typing import Any, Literal
 
@@ -38,7 +37,7 @@ class RunConfig(Section):
         None, description="training seeds of every RL variant in `pipeline` and `study` (one run each, from the "
                           "same dataset and initial policy); None = [run.seed]. The run.seed one keeps the "
                           "run's own paths, another S goes to RUN/seedS/")
-    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:N, mps (under torchrun: each rank's LOCAL_RANK GPU)")
+    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1, ... (under torchrun: each rank's LOCAL_RANK GPU)")
     dtype: Literal["float32", "bfloat16"] = Field(
         "float32", description="bfloat16: the backbone stored in bf16 and forwards autocast on CUDA; "
                                "log-probs, KL and the value head stay fp32")
@@ -57,26 +56,6 @@ class RunConfig(Section):
     def training_seeds(self) -> list[int]:
         """The RL training seeds: `train_seeds`, else the one `seed`."""
         return list(self.train_seeds) if self.train_seeds is not None else [self.seed]
-
-    @field_validator("device")
-    @classmethod
-    def _device_available(cls, device: str) -> str:
-        """Unknown or unavailable devices fail here, naming the key, not inside torch mid-run."""
-        if not re.fullmatch(r"cpu|cuda(:\d+)?|mps", device):
-            raise ValueError("unknown device; use cpu, cuda, cuda:N or mps")
-        if device == "cpu":
-            return device  # no torch import: `config show` stays instant
-        import torch
-
-        if device.startswith("cuda"):
-            index = int(device.partition(":")[2] or 0)
-            if not torch.cuda.is_available():
-                raise ValueError("CUDA is not available on this machine (torch sees no GPU)")
-            if index >= torch.cuda.device_count():
-                raise ValueError(f"this machine has {torch.cuda.device_count()} CUDA device(s)")
-        elif not torch.backends.mps.is_available():
-            raise ValueError("MPS is not available on this machine")
-        return device
 
 
 class RecoverflyConfig(Section):

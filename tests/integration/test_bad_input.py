@@ -205,8 +205,6 @@ def test_a_full_disk_while_appending_episodes_is_one_line_and_resumable(tiny_run
 # -- config values caught deep in a library, and values that make no sense -------------------------
 
 @pytest.mark.parametrize("override, key", [
-    ("run.device=cuda:7", "run.device"),
-    ("run.device=gpu", "run.device"),
     ("policy.backbone.num_heads=3", "policy.backbone.num_heads"),
     ("prompt.template='Fly {where} now'", "prompt.template"),
     ("sim.near=200", "sim.near"),
@@ -215,6 +213,13 @@ def test_a_full_disk_while_appending_episodes_is_one_line_and_resumable(tiny_run
 ])
 def test_a_bad_config_value_names_its_key(override, key):
     assert_one_line(run("config", "show", "-c", "tiny", "--set", override), key)
+
+
+@pytest.mark.parametrize("device", ["cuda:7", "gpu"])
+def test_an_unknown_or_unavailable_device_names_the_key(tiny_run, tmp_path, device):
+    overrides, cfg = tiny_run
+    res = run("pretrain", "-c", "tiny", *sets(overrides), "--set", f"run.device={device}", "--out", tmp_path / "init")
+    assert_one_line(res, "run.device")
 
 
 def test_lora_targets_matching_no_module_name_the_key(tiny_run, tmp_path):
