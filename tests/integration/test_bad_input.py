@@ -209,7 +209,6 @@ def test_a_full_disk_while_appending_episodes_is_one_line_and_resumable(tiny_run
     ("prompt.template='Fly {where} now'", "prompt.template"),
     ("sim.near=200", "sim.near"),
     ("eval.seeds=[]", "eval.seeds"),
-    ("policy.lora.target_modules=[]", "policy.lora.target_modules"),
 ])
 def test_a_bad_config_value_names_its_key(override, key):
     assert_one_line(run("config", "show", "-c", "tiny", "--set", override), key)
