@@ -178,12 +178,13 @@ def _first_line(exc: BaseException, skip_header: bool = False) -> str:
     return lines[1 if skip_header and len(lines) > 1 else 0][:200]
 
 
-def _load_into(module: torch.nn.Module, state: dict[str, torch.Tensor], d: Path, what: str) -> None:
+def _load_into(module: torch.nn.Module, state: dict[str, torch.Tensor], path: Path, what: str) -> None:
     try:
         result = module.load_state_dict(state, strict=False)
     except RuntimeError as exc:  # size mismatch: weights of another architecture
-        raise CheckpointError(f"policy checkpoint {str(d)!r}: {what} weights do not fit the model "
+        raise CheckpointError(f"{path}: {what} weights do not fit the model "
                               f"({_first_line(exc, skip_header=True)})") from None
+    d = path.parent
     if result.missing_keys or result.unexpected_keys:
         names = (result.missing_keys + result.unexpected_keys)[:3]
         raise CheckpointError(f"policy checkpoint {str(d)!r}: {what} weights do not fit the model ({', '.join(names)} ...)")
@@ -193,7 +194,8 @@ def _read_safetensors(path: Path, d: Path) -> dict[str, torch.Tensor]:
     try:
         return load_file(str(path))
     except Exception as exc:  # safetensors raises its own error types for a damaged file
-        raise CheckpointError(f"policy checkpoint {str(d)!r}: {path.name} is unreadable ({exc})") from None
+        raise CheckpointError(f"{path}: damaged or not a safetensors file ({_first_line(exc)}); "
+                              "re-create the checkpoint") from None
 
 
 def load_policy(directory: str | Path, cfg: Any = None, device: str | torch.device = "cpu") -> VlaPolicy:
@@ -268,12 +270,12 @@ def load_policy(directory: str | Path, cfg: Any = None, device: str | torch.devi
     if legacy:
         if meta.get("lora") is not None:
             enable_lora(policy, LoraConfig.model_validate(meta["lora"]))
-        _load_into(policy, _read_safetensors(d / "model.safetensors", d), d, "policy")
+        _load_into(policy, _read_safetensors(d / "model.safetensors", d), d / "model.safetensors", "policy")
         return policy.to(device)
-    _load_into(policy.backbone, _read_safetensors(d / "model.safetensors", d), d, "language-model")
+    _load_into(policy.backbone, _read_safetensors(d / "model.safetensors", d), d / "model.safetensors", "language-model")
     for attr, name in PARTS.items():
         if getattr(policy, attr) is not None:
-            _load_into(getattr(policy, attr), _read_safetensors(d / name, d), d, attr)
+            _load_into(getattr(policy, attr), _read_safetensors(d / name, d), d / name, attr)
     if meta.get("lora") is not None:  # a live adapter: the policy computes base + adapter, unmerged
         from peft import set_peft_model_state_dict
 

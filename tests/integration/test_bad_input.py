@@ -62,14 +62,17 @@ def _policy_json_without_key(d):
     (d / "policy.json").write_text(json.dumps(meta))
 
 
+TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json")  # the HF-native layout: beside the weights
+
+
 def _empty_tokenizer(d):
-    shutil.rmtree(d / "tokenizer")
-    (d / "tokenizer").mkdir()
+    for name in TOKENIZER_FILES:
+        (d / name).write_text("{}")
 
 
 def _damaged_tokenizer(d):
-    for f in (d / "tokenizer").iterdir():
-        f.write_bytes(b"\x00garbage{")
+    for name in TOKENIZER_FILES:
+        (d / name).write_bytes(b"\x00garbage{")
 
 
 DAMAGES = {
@@ -95,7 +98,7 @@ def test_a_damaged_checkpoint_is_one_line(tiny_run, tmp_path, damage, role):
                   "--out", tmp_path / "eval")
     else:
         res = run("train", "--stage", 1, "-c", "tiny", *sets(overrides), "--init", bad, "--out", tmp_path / "s1")
-    assert_one_line(res, bad / named if named != "tokenizer" else bad / "tokenizer")
+    assert_one_line(res, bad / named if named != "tokenizer" else bad, named)
 
 
 # -- damaged inputs ------------------------------------------------------------------------------
