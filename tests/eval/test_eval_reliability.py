@@ -29,8 +29,7 @@ def harness(tmp_path, monkeypatch):
     """evaluate() over fake 4-episode splits whose jobs finish in a shuffled order."""
     splits = {s: [SimpleNamespace(id=f"{s}-e{i}") for i in range(4)]
               for s in ("test-seen", "test-unseen-map", "test-unseen-object")}
-    monkeypatch.setattr("recoverfly.data.prepare.load_dataset",
-                        lambda cfg: SimpleNamespace(split=lambda n: splits[n]))
+    monkeypatch.setattr(ev, "load_dataset", lambda cfg: SimpleNamespace(split=lambda n: splits[n]))
     played, order = [], {"seed": 0}
 
     def run_jobs(cfg, agent, jobs, on_result):
@@ -46,7 +45,7 @@ def harness(tmp_path, monkeypatch):
 
 def evaluate(overrides, out):
     cfg = load_config("tiny", overrides)
-    return ev.evaluate(cfg, policy="expert", out=out, show=False, agent=StubAgent(), progress=False)
+    return ev.evaluate(cfg, policy="expert", out=out, agent=StubAgent(), progress=False)
 
 
 def test_a_narrower_evaluation_returns_the_requested_subset(harness):

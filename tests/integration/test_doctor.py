@@ -23,7 +23,7 @@ def sound_run(tiny_run, tmp_path_factory):
     shutil.copytree(cfg.run_dir, run_dir, ignore=shutil.ignore_patterns("eval"))
     moved = [o for o in overrides if not o.startswith("run.dir=")]
     ecfg = load_config("tiny", [f"run.dir={run_dir}", *moved, "eval.split=seen", "eval.seeds=[1,42]"])
-    evaluate(ecfg, policy="expert", out=run_dir / "eval" / "expert", show=False, progress=False)
+    evaluate(ecfg, policy="expert", out=run_dir / "eval" / "expert", progress=False)
     return run_dir
 
 

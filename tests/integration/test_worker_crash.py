@@ -57,7 +57,7 @@ def test_a_worker_killed_mid_evaluation_leaves_metrics_json_byte_identical(tiny_
     overrides, cfg = tiny_run
     over = [*overrides, "eval.split=seen", "eval.seeds=[1,42]", "eval.max_episodes=2"]
     policy = str(cfg.run_dir / "init")
-    plain = ev.evaluate(load_config("tiny", over), policy=policy, out=tmp_path / "plain", show=False, progress=False)
+    plain = ev.evaluate(load_config("tiny", over), policy=policy, out=tmp_path / "plain", progress=False)
     real = runner.run_jobs
     venvs = []
 
@@ -69,7 +69,7 @@ def test_a_worker_killed_mid_evaluation_leaves_metrics_json_byte_identical(tiny_
 
     monkeypatch.setattr(ev, "run_jobs", killing)
     killed = ev.evaluate(load_config("tiny", [*over, "run.num_workers=1"]), policy=policy, out=tmp_path / "killed",
-                         show=False, progress=False)
+                         progress=False)
     assert sum(v.restarts for v in venvs) == 2
     assert (plain.out_dir / "metrics.json").read_bytes() == (killed.out_dir / "metrics.json").read_bytes()
     rows = lambda d: sorted((d / "episodes.jsonl").read_text().splitlines())
