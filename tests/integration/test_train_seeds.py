@@ -40,4 +40,5 @@ def test_pipeline_trains_every_seed_from_one_init_and_pools_them(tiny_run, tmp_p
     before = {p: p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file() and "report" not in p.parts}
     res = runner.invoke(app, args)  # everything up to date: skipped
     assert res.exit_code == 0, res.output
-    assert all(p.stat().st_mtime_ns == t for p, t in before.items())
+    # untouched but for the output locks (`.NAME.lock`, re-taken by every command that checks its outputs)
+    assert [p for p, t in before.items() if p.stat().st_mtime_ns != t and not p.name.endswith(".lock")] == []
