@@ -277,7 +277,7 @@ def pipeline_cmd(
 @app.command("study")
 @user_errors
 def study_cmd(
-    study: str = typer.Option(..., "--study", metavar="[ablations|sampling|ppo]", help="which paper study"),
+    study: str = typer.Option(..., "--study", metavar="[ablations|sampling|ppo|val_sweep]", help="which study (recoverfly/presets/studies)"),
     config: Optional[str] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
     seeds: Optional[str] = typer.Option(None, "--seeds", help="evaluation seeds"),

@@ -121,15 +121,20 @@ def _run_study(cfg: RecoverflyConfig, study: str, spec: dict, study_dir: Path) -
     cfg.save(study_dir)
     for variant in spec["variants"]:
         vdir = study_dir / variant["name"]
-        vcfg = cfg.with_overrides({**variant["set"], "run.dir": str(vdir), "data.dir": str(cfg.data_dir)})
+        # A study's `set` holds what all its variants share (the sweep's training semantics)
+        vcfg = cfg.with_overrides({**spec.get("set", {}), **variant["set"], "run.dir": str(vdir),
+                                   "data.dir": str(cfg.data_dir)})
         train_and_evaluate(vcfg, vdir, init)
     # Last, so that a pipeline running alongside has usually evaluated the same policy by then.
     init_eval = study_dir / "init" / "eval" / "init"
     _start_from(cfg.run_dir / "eval" / "init", init_eval)
     evaluate_fresh(cfg, str(init), init_eval)
-    write_json(study_dir / "study.json", {"study": study, "train_seeds": cfg.run.training_seeds, "variants": [
-        {k: v[k] for k in ("name", "label", "components")} for v in spec["variants"]]})
-    build_report(cfg, study, [study_dir], study_dir / "report")
+    kind = spec.get("kind", study)  # a study's layout: its own name, or `kind` (val_sweep is a sweep)
+    write_json(study_dir / "study.json", {"study": study, "kind": kind, "train_seeds": cfg.run.training_seeds,
+                                          "variants": [{"name": v["name"], "label": v.get("label", v["name"]),
+                                                        "components": v.get("components", {})}
+                                                       for v in spec["variants"]]})
+    build_report(cfg, kind, [study_dir], study_dir / "report")
     return study_dir
 
 
@@ -147,7 +152,7 @@ def build_report(cfg: RecoverflyConfig, kind: str, run_dirs: list[Path], out: Pa
 
     if kind not in REPORT_KINDS:
         raise UserError(f"report {kind!r}: allowed kinds are {', '.join(REPORT_KINDS)}")
-    study = kind if kind in ("ablations", "sampling", "ppo") else None
+    study = kind if kind in ("ablations", "sampling", "ppo", "sweep") else None
     if not run_dirs:
         if kind == "replay":
             study = "ablations"  # failure replay's own comparison: ablation IDs 1 -> 2

@@ -3,7 +3,7 @@
 Layouts read (see docs/ARCHITECTURE.md):
 - run dir: `eval/<policy>/{metrics.json,episodes.jsonl}`, `stageN/{log.jsonl,replay_pool.json}`,
   `data/manifest.json`, and optionally `studies/<study>/` study dirs.
-- study dir: `study.json` = {"study": name, "kind"?: ablations|sampling|ppo,
+- study dir: `study.json` = {"study": name, "kind"?: ablations|sampling|ppo|sweep,
   "replay_pair"?: [baseline, new], "variants": [{"name", "label", "components": {...}}]},
   `<variant>/eval/final/...`, `<variant>/stage*/...`, `init/eval/init/metrics.json`.
 - replay report: a study dir, or any two of: an evaluation dir (`RUN/eval/<policy>/`, holding
@@ -34,11 +34,11 @@ from recoverfly.report.render import FORMATS, atomic_write_text, to_markdown, to
 from recoverfly.report.runs import ROOT_SEED, load_evaluations, seed_runs
 from recoverfly.report.tables import (
     SPLIT_LABELS, Comparison, Entry, Table, ablation_table, comparison_table, main_table, ppo_table, replay_table,
-    sampling_table,
+    sampling_table, sweep_table,
 )
 
-REPORT_KINDS = ("main", "ablations", "sampling", "replay", "ppo", "all")
-STUDY_KINDS = ("ablations", "sampling", "ppo")
+REPORT_KINDS = ("main", "ablations", "sampling", "replay", "ppo", "sweep", "all")
+STUDY_KINDS = ("ablations", "sampling", "ppo", "sweep")
 POLICY_ORDER = ("expert", "random", "fixed", "init", "final")
 POLICY_LABELS = {
     "expert": "Expert (privileged)",
@@ -123,7 +123,8 @@ def study_comparisons(kind: str, init: Entry, variants: Sequence[Entry]) -> list
     """The differences the paper reads in each study: the ablation's steps (each ID minus the
     one before, ID 1 minus the initial policy) and the full method minus the initial policy;
     every sampling strategy minus the initial policy and the last (the curriculum) minus each
-    other; every PPO level minus the first (token minus sequence)."""
+    other; every PPO level minus the first (token minus sequence); every setting of a sweep
+    minus the initial policy."""
     def diff(new: Entry, base: Entry) -> Comparison:
         return Comparison(f"{new.label} − {base.label}", new, base)
 
@@ -133,6 +134,8 @@ def study_comparisons(kind: str, init: Entry, variants: Sequence[Entry]) -> list
     if kind == "sampling":
         last = variants[-1:]
         return [diff(v, init) for v in variants] + [diff(last[0], v) for v in variants[:-1]] if last else []
+    if kind == "sweep":
+        return [diff(v, init) for v in variants]
     return [diff(v, variants[0]) for v in variants[1:]]
 
 
@@ -239,6 +242,24 @@ def sampling_section(study_dir: Path, seeds: Seeds = None, fig_dir: Path | None 
     table = sampling_table(variants, seeds, init=init)
     section = Section(f"Scene sampling ({study_dir})", [_named(table, study)])
     _study_differences(section, study, "sampling", init, variants, fig_dir, seeds)
+    return section
+
+
+def sweep_section(study_dir: Path, seeds: Seeds = None, fig_dir: Path | None = None) -> Section:
+    """A settings sweep: SR per setting with its change against the initial policy, the paired
+    differences, and each setting's critic fit (explained variance of its training rollouts)."""
+    study = load_study(study_dir)
+    init, variants = init_entry(study_dir, study), variant_entries(study_dir, study)
+    section = Section(f"Settings sweep ({study_dir})", [_named(sweep_table(variants, seeds, init=init), study)])
+    _study_differences(section, study, "sweep", init, variants, fig_dir, seeds)
+    for v in study["variants"]:
+        for seed, sdir in seed_runs(Path(study_dir) / v["name"]).items():
+            logs, _ = stage_logs(sdir)
+            fits = [r[log_keys.EXPLAINED_VARIANCE] for log in logs for r in log if log_keys.EXPLAINED_VARIANCE in r]
+            if fits:
+                label = v.get("label", v["name"]) + ("" if seed == ROOT_SEED else f" (seed {seed})")
+                section.tables[0].notes.append(f"{label}: critic explained variance per update "
+                                     f"{', '.join(f'{x:.2f}' for x in fits)} (training rollouts, before each update)")
     return section
 
 
@@ -489,6 +510,8 @@ def study_sections(study_dir: Path, fig_dir: Path, seeds: Seeds = None) -> list[
         return [ablations_section(study_dir, seeds, fig_dir), replay_section([study_dir], fig_dir / "replay")]
     if kind == "sampling":
         return [sampling_section(study_dir, seeds, fig_dir)]
+    if kind == "sweep":
+        return [sweep_section(study_dir, seeds, fig_dir)]
     return [ppo_section(study_dir, fig_dir, seeds)]
 
 
@@ -558,6 +581,8 @@ def build_sections(kind: str, run_dirs: Sequence[Path], out_dir: Path, seeds: Se
         return [sampling_section(d, seeds, fig_dir) for d in run_dirs]
     if kind == "ppo":
         return [ppo_section(d, fig_dir, seeds) for d in run_dirs]
+    if kind == "sweep":
+        return [sweep_section(d, seeds, fig_dir) for d in run_dirs]
     if kind == "replay":
         return [replay_section(run_dirs, fig_dir)]
     return all_sections(run_dirs, fig_dir, seeds, rare_threshold)

@@ -424,9 +424,21 @@ def sampling_table(entries: Sequence[Entry], seeds: Sequence[str] | None = None,
 
     With `init`, the initial policy heads the table (unranked) and every strategy shows its
     change against it, as in the ablation table."""
+    return variants_table("sampling", "Scene-sampling strategies (full-split SR, %)", ("strategy", "Sampling Strategy"),
+                          entries, seeds, init)
+
+
+def sweep_table(entries: Sequence[Entry], seeds: Sequence[str] | None = None, init: Entry | None = None) -> Table:
+    """A settings sweep (`recoverfly study --study val_sweep`): one row per setting, full-split
+    SR per evaluated split (val, where settings are chosen) and its change against `init`."""
+    return variants_table("sweep", "Settings sweep (full-split SR, %)", ("setting", "Setting"), entries, seeds, init)
+
+
+def variants_table(name: str, title: str, header: tuple[str, str], entries: Sequence[Entry],
+                   seeds: Sequence[str] | None = None, init: Entry | None = None) -> Table:
+    """Rows of variants (the initial policy first, unranked, where given), full-split SR per split."""
     refs = _refs_by_split([e for e in (init, *entries) if e is not None], seeds)
-    table = Table("sampling", "Scene-sampling strategies (full-split SR, %)",
-                  [Column("strategy", "Sampling Strategy", align="left")] + _sr_columns(list(refs)))
+    table = Table(name, title, [Column(*header, align="left")] + _sr_columns(list(refs)))
     _sr_rows(table, init, entries, refs)
     return rank_columns(table)
 

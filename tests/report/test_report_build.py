@@ -200,3 +200,26 @@ def test_scene_distribution_follows_the_runs_data_dir(tmp_path, run_dir):
     (run_dir / "init" / "config.yaml").write_text(yaml.safe_dump({"data": {"dir": str(tmp_path / "nowhere")}}))
     report("all", [run_dir], tmp_path / "report2")
     assert f"missing: {tmp_path / 'nowhere' / 'manifest.json'}" in (tmp_path / "report2" / "report.md").read_text()
+
+
+def test_sweep_report_compares_every_setting_with_init(tmp_path):
+    study = tmp_path / "sweep"
+    study.mkdir()
+    (study / "study.json").write_text(json.dumps({"study": "val_sweep", "kind": "sweep", "variants": [
+        {"name": "a", "label": "lr 1e-3"}, {"name": "b", "label": "lr 2e-3"}]}))
+    write_eval(study / "init", "init", episodes(lambda s, i, seed: i == 0))
+    write_eval(study / "a", "final", episodes(lambda s, i, seed: i < 2))
+    write_eval(study / "b", "final", episodes(lambda s, i, seed: False))
+    (study / "a" / "stage1").mkdir()
+    (study / "a" / "stage1" / "log.jsonl").write_text(
+        "".join(json.dumps({"train/explained_variance": v}) + "\n" for v in (0.125, -0.5)))
+    report("sweep", [study], tmp_path / "out", formats=["md"])
+    md = (tmp_path / "out" / "val_sweep_sweep.md").read_text()
+    assert "| BC init (AerialVLA analogue) | 25.00 [" in md
+    assert re.search(r"\| lr 1e-3 \| \*\*50\.00\*\* \[\S+, \S+\] \(\+25\.00 ↑\)", md)
+    assert re.search(r"\| lr 2e-3 \| <u>0\.00</u> \[0\.00, 0\.00\] \(-25\.00 ↓\)", md)
+    diffs = (tmp_path / "out" / "val_sweep_differences.md").read_text()
+    assert "| lr 1e-3 − BC init (AerialVLA analogue) | +25.00 [" in diffs
+    assert "| lr 2e-3 − BC init (AerialVLA analogue) | -25.00 [" in diffs
+    assert "- lr 1e-3: critic explained variance per update 0.12, -0.50 (training rollouts" in md
+    assert "lr 2e-3: critic" not in md  # no log, no line
