@@ -2,7 +2,9 @@
 # batch sizes, scene-conditioned replay, the reference once per rollout epoch). One factor at a
 # time around a centre: policy lr 5e-4 / 1e-3 / 2e-3, global batch (transitions per optimizer
 # step) 32 / 128 / 320, rollout size 128 (one round of 16 whole episodes, ~600 transitions) / 1024
-# (~two rounds). Run with the evaluation on val and TravelUAV's episode rules:
+# (~two rounds). Each setting trains stage 1 (the full method's empirical stage: replay, KL) from
+# default's initial policy, once; the chosen setting then serves both stages. Run with the
+# evaluation on val and TravelUAV's episode rules:
 #   recoverfly study --study val_sweep -c default --set eval.split=val \
 #     --set eval.far_stop=continue --set eval.away_rule=traveluav
 study: val_sweep
@@ -16,6 +18,7 @@ set:                       # what every setting shares: the new semantics (the c
   ppo.policy_lr: 1.0e-3
   ppo.global_batch: 128
   ppo.rollout_batch: 128
+  curriculum.stage2: null  # stage 1 only
 variants:
   - {name: lr5e-4, label: "lr 5e-4, batch 128, rollout 128", set: {ppo.policy_lr: 5.0e-4}}
   - {name: centre, label: "lr 1e-3, batch 128, rollout 128", set: {}}
