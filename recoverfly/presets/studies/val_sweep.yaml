@@ -20,8 +20,8 @@ set:                       # what every setting shares: the new semantics (the c
   ppo.rollout_batch: 128
   curriculum.stage2: null  # stage 1 only
 variants:
-  - {name: lr5e-4, label: "lr 5e-4, batch 128, rollout 128", set: {ppo.policy_lr: 5.0e-4}}
   - {name: centre, label: "lr 1e-3, batch 128, rollout 128", set: {}}
+  - {name: lr5e-4, label: "lr 5e-4, batch 128, rollout 128", set: {ppo.policy_lr: 5.0e-4}}
   - {name: lr2e-3, label: "lr 2e-3, batch 128, rollout 128", set: {ppo.policy_lr: 2.0e-3}}
   - {name: gb32, label: "lr 1e-3, batch 32, rollout 128", set: {ppo.global_batch: 32}}
   - {name: rb1024, label: "lr 1e-3, batch 128, rollout 1024", set: {ppo.rollout_batch: 1024}}
