@@ -207,6 +207,29 @@ app.command("train-stage2")(_stage_alias(2))
 
 # -- evaluation ------------------------------------------------------------------------
 
+@app.command("critic")
+@user_errors
+def critic_cmd(
+    policy: Path = typer.Option(..., "--policy", metavar="DIR", help="a policy checkpoint or a run/stage directory"),
+    config: Optional[str] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
+    split: str = typer.Option("val", "--split", metavar="[val|seen|unseen-map|unseen-object]",
+                              help="whose tasks to play (each once)"),
+    max_episodes: Optional[int] = typer.Option(None, "--max-episodes", help="only the first N tasks of the split"),
+    as_json: bool = typer.Option(False, "--json", help="print the figures as JSON"),
+) -> None:
+    """The value head's explained variance on a split's tasks, sampled as in training."""
+    from recoverfly.rl.critic_fit import critic_fit
+
+    fit = critic_fit(_load(config, set_), policy, split, max_episodes)
+    if as_json:
+        typer.echo(json.dumps(fit, indent=2))
+    else:
+        typer.echo(f"{split}: {fit['episodes']} episodes, {fit['transitions']} steps, SR {fit['success_rate']:.1f}% "
+                   f"(sampled); explained variance {fit['explained_variance']:.3f} of the lambda-returns, "
+                   f"{fit['explained_variance_discounted']:.3f} of the discounted returns")
+
+
 @app.command("evaluate")
 @user_errors
 def evaluate_cmd(
