@@ -2,7 +2,9 @@
 
 - Atomic writes: a temporary name in the same directory, fsync, then a rename (and an fsync
   of the directory), so a kill or a power cut leaves the old file or the new one, never half
-  a file. `replace_dir` does the same for a directory built under a temporary name.
+  a file: `write_bytes/text/json` for data in hand, `atomic_path` for writers that take a
+  file name (torch.save, safetensors, matplotlib, imageio). `replace_dir` does the same for a
+  directory built under a temporary name (`atomic_dir` builds one and renames it).
 - Write failures (full disk, read-only directory, a file where a directory should be) become
   one `OutputError` line naming the path and, for a full disk, the free space left; the
   temporary file is removed.
@@ -113,26 +115,44 @@ def fsync_dir(path: Path | str) -> None:
         os.close(fd)
 
 
-def write_bytes(path: Path | str, data: bytes, durable: bool = True) -> Path:
-    """Write `data` to `path` atomically (temporary name, fsync, rename)."""
+def _fsync_file(path: Path) -> None:
+    fd = os.open(str(path), os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path | str, durable: bool = True, keep_suffix: bool = False) -> Iterator[Path]:
+    """A temporary file name for a writer that wants one (torch.save, savefig, imageio, a
+    streamed JSONL) in a fresh hidden directory beside `path`, renamed into place when the
+    block ends; removed, with its directory, if the block raises. The name is fixed, as some
+    writers record it (torch.save names its archive after the file: same data, same bytes):
+    `NAME.tmp`, or with `keep_suffix` `STEM.tmp.SUFFIX` for writers that pick the format by
+    the name (ffmpeg)."""
     path = Path(path)
     with output_errors(path):
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+        tmp_dir = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+        tmp = tmp_dir / (f"{path.stem}.tmp{path.suffix}" if keep_suffix else f"{path.name}.tmp")
         try:
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(data)
-                if durable:
-                    fh.flush()
-                    os.fsync(fh.fileno())
+            yield tmp
+            if durable:
+                _fsync_file(tmp)
             os.chmod(tmp, 0o666 & ~current_umask())
             os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
+        finally:
+            shutil.rmtree(tmp_dir, ignore_errors=True)
         if durable:
             fsync_dir(path.parent)
-    return path
+
+
+def write_bytes(path: Path | str, data: bytes, durable: bool = True) -> Path:
+    """Write `data` to `path` atomically (temporary name, fsync, rename)."""
+    with atomic_path(path, durable) as tmp:
+        with os.fdopen(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), "wb") as fh:
+            fh.write(data)
+    return Path(path)
 
 
 def write_text(path: Path | str, text: str, if_changed: bool = False, durable: bool = True) -> Path:
@@ -186,6 +206,19 @@ def temp_dir_beside(final: Path) -> Path:
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
     os.chmod(tmp, 0o777 & ~current_umask())
     return tmp
+
+
+@contextlib.contextmanager
+def atomic_dir(final: Path | str) -> Iterator[Path]:
+    """A temporary sibling directory to build `final` in: renamed into place (replacing an
+    older one, `replace_dir`) when the block ends, removed if it raises."""
+    tmp = temp_dir_beside(Path(final))
+    try:
+        yield tmp
+        replace_dir(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 # -- exclusive output directories ----------------------------------------------------------

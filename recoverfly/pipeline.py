@@ -15,7 +15,7 @@ import yaml
 
 from recoverfly.config import PRESETS_DIR, RecoverflyConfig
 from recoverfly.errors import ConfigError, MissingPrerequisite, UserError
-from recoverfly.io import make_output_dir, output_errors, output_lock, waiting_for_locks, write_json
+from recoverfly.io import atomic_dir, make_output_dir, output_errors, output_lock, waiting_for_locks, write_json
 from recoverfly.report.runs import TRAIN_SEEDS_FILE
 
 STUDIES_DIR = PRESETS_DIR / "studies"
@@ -142,7 +142,8 @@ def _start_from(done: Path, out: Path) -> None:
     """Seed `out` with an evaluation already done (the pipeline's, of the same initial policy):
     `evaluate` then plays only what is missing, or starts over if its protocol differs."""
     if not out.exists() and (done / "eval_meta.json").is_file():
-        shutil.copytree(done, out)
+        with atomic_dir(out) as tmp:  # a kill leaves no half copy that evaluate would take for done
+            shutil.copytree(done, tmp, dirs_exist_ok=True)
 
 
 def build_report(cfg: RecoverflyConfig, kind: str, run_dirs: list[Path], out: Path | None,

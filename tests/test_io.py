@@ -8,7 +8,8 @@ import textwrap
 
 import pytest
 
-from recoverfly.io import OutputLocked, lock_path, output_lock, replace_dir, write_json, write_text
+from recoverfly.io import (OutputLocked, atomic_dir, atomic_path, lock_path, output_lock, replace_dir, write_json,
+                           write_text)
 
 HOLD = textwrap.dedent("""
     import sys, time
@@ -66,3 +67,36 @@ def test_atomic_writes_replace_whole_files_and_leave_no_temporary(tmp_path):
     (new / "f").write_text("2")
     replace_dir(new, d)
     assert [p.name for p in d.iterdir()] == ["f"] and sorted(p.name for p in tmp_path.iterdir()) == ["d", "x.json"]
+
+
+def test_a_writer_that_fails_leaves_the_old_file_and_no_temporary(tmp_path):
+    """atomic_path (torch.save, figures, recordings) and atomic_dir (datasets, checkpoints)."""
+    path = tmp_path / "state.pt"
+    path.write_bytes(b"old")
+    with pytest.raises(RuntimeError):
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(b"half")
+            raise RuntimeError("killed mid-write")
+    with pytest.raises(RuntimeError):
+        with atomic_dir(tmp_path / "ckpt") as tmp:
+            (tmp / "weights").write_bytes(b"half")
+            raise RuntimeError("killed mid-write")
+    assert path.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["state.pt"]
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(b"new")
+    with atomic_dir(tmp_path / "ckpt") as tmp:
+        (tmp / "weights").write_bytes(b"w")
+    assert path.read_bytes() == b"new" and (tmp_path / "ckpt" / "weights").read_bytes() == b"w"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt", "state.pt"]
+
+
+def test_torch_save_through_atomic_path_gives_the_same_bytes_every_time(tmp_path):
+    """torch.save names its archive after the file: the temporary name must not vary."""
+    import torch
+
+    state = {"w": torch.arange(4.0)}
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        with atomic_path(tmp_path / name / "train_state.pt") as tmp:
+            torch.save(state, tmp)
+    assert (tmp_path / "a" / "train_state.pt").read_bytes() == (tmp_path / "b" / "train_state.pt").read_bytes()

@@ -8,13 +8,13 @@ Reading refuses a truncated or edited file with the file name, line and what is 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Iterable, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from recoverfly.errors import DataError
+from recoverfly.io import atomic_path
 
 Split = Literal["train", "test-seen", "test-unseen-map", "test-unseen-object", "val"]
 # Generation order; a split's index seeds its episodes, so `val` (last, added later) has a
@@ -74,13 +74,10 @@ class EpisodeRecord(Record):
 
 def write_jsonl(path: Path, records: Iterable[Record]) -> None:
     """Write records one per line, atomically (temporary name, then rename)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w") as fh:
+    with atomic_path(path) as tmp, tmp.open("w") as fh:
         for rec in records:
             fh.write(json.dumps(rec.model_dump(mode="json"), sort_keys=True, separators=(",", ":")))
             fh.write("\n")
-    os.replace(tmp, path)
 
 
 def read_episodes(path: Path) -> list[EpisodeRecord]:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +25,7 @@ from recoverfly.config.data import DataConfig
 from recoverfly.data.episodes import EVAL_SPLITS, SPLITS, EpisodeRecord, Split, read_episodes, write_jsonl
 from recoverfly.data.sampling import SceneSampler
 from recoverfly.errors import DataError, MissingPrerequisite
-from recoverfly.io import make_output_dir, output_errors, output_lock, replace_dir, write_text
+from recoverfly.io import atomic_dir, make_output_dir, output_errors, output_lock, write_text
 from recoverfly.progress import stderr_console
 from recoverfly.sim.objects import COLOURS, SIZES, TRAIN_CATEGORIES, UNSEEN_CATEGORIES
 from recoverfly.sim.scene import scene_catalogue, get_scene
@@ -212,11 +211,8 @@ def prepare_data(cfg, out: Path | None = None, force: bool = False, progress: bo
         if not force and _up_to_date(out, cfg):
             return out
         check_replaceable(out)  # again under the lock: another process may have written it
-        with tempfile.TemporaryDirectory(prefix=f".{out.name}.tmp-", dir=out.parent) as tmp_name:
-            tmp = Path(tmp_name) / "dataset"
-            tmp.mkdir()
+        with atomic_dir(out) as tmp:
             _generate(cfg, tmp, progress)
-            replace_dir(tmp, out)
     return out
 
 

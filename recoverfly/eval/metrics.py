@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 from recoverfly.errors import DataError
+from recoverfly.io import make_output_dir, write_bytes
 
 TEST_SPLIT_NAMES: tuple[str, ...] = ("seen", "unseen-map", "unseen-object")  # the paper's tables, `--split all`
 EVAL_SPLIT_NAMES: tuple[str, ...] = (*TEST_SPLIT_NAMES, "val")
@@ -221,8 +222,6 @@ def metrics_bytes(metrics: Mapping[str, Any]) -> bytes:
 
 def write_metrics(path: Path, metrics: Mapping[str, Any]) -> Path:
     """Write metrics.json atomically (temporary name, fsync, rename)."""
-    from recoverfly.io import make_output_dir, write_bytes
-
     path = Path(path)
     make_output_dir(path.parent)
     return write_bytes(path, metrics_bytes(metrics))

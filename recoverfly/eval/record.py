@@ -10,7 +10,6 @@ temporary name, then renamed).
 from __future__ import annotations
 
 import importlib.util
-import os
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ from recoverfly.config import RecoverflyConfig
 from recoverfly.errors import UserError
 from recoverfly.eval.agents import Agent
 from recoverfly.eval.runner import Job, run_jobs
+from recoverfly.io import atomic_path, make_output_dir
 
 FORMATS = ("gif", "mp4")
 FRAME_MS = 250  # 4 steps per second
@@ -68,15 +68,12 @@ class EpisodeRecorder:
     def _write(self, episode, seed: int, frames: list[np.ndarray]) -> Path:
         import imageio.v3 as iio
 
-        folder = self.out_dir / episode.split
-        folder.mkdir(parents=True, exist_ok=True)
-        final = folder / f"{episode.id}-seed{seed}.{self.fmt}"
-        tmp = folder / f".{final.stem}.tmp.{self.fmt}"
-        if self.fmt == "gif":
-            iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=FRAME_MS, loop=0)
-        else:
-            iio.imwrite(tmp, np.stack(frames), extension=".mp4", fps=1000 // FRAME_MS)
-        os.replace(tmp, final)
+        final = make_output_dir(self.out_dir / episode.split) / f"{episode.id}-seed{seed}.{self.fmt}"
+        with atomic_path(final, keep_suffix=True) as tmp:  # ffmpeg picks the container by the name
+            if self.fmt == "gif":
+                iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=FRAME_MS, loop=0)
+            else:
+                iio.imwrite(tmp, np.stack(frames), extension=".mp4", fps=1000 // FRAME_MS)
         return final
 
 

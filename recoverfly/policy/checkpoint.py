@@ -31,8 +31,6 @@ never leaves a half checkpoint under the final name. Checkpoints of format 1 (on
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +40,7 @@ from transformers import AutoConfig, AutoModelForCausalLM, GenerationConfig
 
 from recoverfly.config.policy import LoraConfig
 from recoverfly.errors import CheckpointError
-from recoverfly.io import temp_dir_beside
+from recoverfly.io import atomic_dir
 from recoverfly.policy.actions import ActionGrammar
 from recoverfly.policy.device import torch_dtype
 from recoverfly.policy.model import VlaPolicy, enable_lora, merge_lora
@@ -59,6 +57,7 @@ IMAGE_PROCESSOR_DIR = "image_processor"  # a VLM backbone's own, when it has one
 
 
 def _write_json(path: Path, data: Any) -> None:
+    """A file of the temporary directory (the directory is what is renamed into place)."""
     path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
@@ -96,8 +95,7 @@ def save_policy(policy: VlaPolicy, directory: str | Path, extra: dict[str, Any] 
     from recoverfly.policy.card import write_card
 
     final = Path(directory)
-    tmp = temp_dir_beside(final)
-    try:
+    with atomic_dir(final) as tmp:
         adapter_role = None
         if policy.has_adapter:
             merged = merge_over is not None
@@ -127,16 +125,6 @@ def save_policy(policy: VlaPolicy, directory: str | Path, extra: dict[str, Any] 
         write_card(tmp)
         files = sorted(p.name for p in tmp.iterdir())
         _write_json(tmp / "manifest.json", {"format": FORMAT, "files": files})
-        old = None
-        if final.exists():
-            old = final.parent / f".{final.name}.old-{os.getpid()}"
-            os.replace(final, old)
-        os.replace(tmp, final)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return final
 
 

@@ -26,11 +26,12 @@ import yaml
 from rich.text import Text
 
 from recoverfly.errors import DataError, MissingPrerequisite, UserError
+from recoverfly.io import make_output_dir, write_text
 from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, TEST_SPLIT_NAMES, read_episode_results, read_jsonl, read_metrics
 from recoverfly.eval.transitions import transitions_by_split
 from recoverfly.report import claims, figures
 from recoverfly.rl import log_keys
-from recoverfly.report.render import FORMATS, atomic_write_text, to_markdown, to_rich, write_table
+from recoverfly.report.render import FORMATS, to_markdown, to_rich, write_table
 from recoverfly.report.runs import ROOT_SEED, load_evaluations, seed_runs
 from recoverfly.report.tables import (
     SPLIT_LABELS, Comparison, Entry, Table, ablation_table, comparison_table, main_table, ppo_table, replay_table,
@@ -616,7 +617,7 @@ def report(kind: str, run_dirs: Sequence[Path], out_dir: Path, formats: Sequence
     if estimates:
         written.append(write_estimates(out_dir / "metrics.json", estimates))
     if kind == "all":
-        written.append(atomic_write_text(out_dir / "report.md", report_markdown(sections, out_dir)))
+        written.append(write_text(make_output_dir(out_dir) / "report.md", report_markdown(sections, out_dir)))
     return written
 
 
@@ -631,4 +632,5 @@ def write_estimates(path: Path, estimates: dict[str, dict]) -> Path:
         except json.JSONDecodeError:
             old = {}
     merged = {**(old if isinstance(old, dict) else {}), **estimates}
-    return atomic_write_text(path, json.dumps(merged, indent=2, sort_keys=True) + "\n")
+    make_output_dir(path.parent)
+    return write_text(path, json.dumps(merged, indent=2, sort_keys=True) + "\n")

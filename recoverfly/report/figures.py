@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from collections import Counter
 
-import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -17,6 +16,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
+from recoverfly.io import atomic_path, make_output_dir
 from recoverfly.report.log_fields import CURVES, log_value
 from recoverfly.rl import log_keys as K
 
@@ -27,13 +27,12 @@ _COLOURS = ("#4C72B0", "#DD8452", "#55A868", "#C44E52", "#8172B3", "#937860", "#
 
 
 def _save(fig: Figure, path: Path) -> Path:
-    """Render to `<path>.tmp.png` and rename, so a reader never sees a half-written PNG."""
+    """Render under a temporary name and rename, so a reader never sees a half-written PNG."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_output_dir(path.parent)
     FigureCanvasAgg(fig)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, format="png", dpi=120, metadata={"Software": None})
-    os.replace(tmp, path)
+    with atomic_path(path, keep_suffix=True) as tmp:
+        fig.savefig(tmp, format="png", dpi=120, metadata={"Software": None})
     return path
 
 

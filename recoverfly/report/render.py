@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import io
-import os
 from pathlib import Path
 from typing import Iterable
 
@@ -19,6 +18,7 @@ from rich.cells import cell_len
 from rich.table import Table as RichTable
 from rich.text import Text
 
+from recoverfly.io import make_output_dir, write_text
 from recoverfly.report.tables import Cell, Column, Entry, Row, Table, main_table
 
 MISSING = "–"
@@ -387,16 +387,8 @@ def print_metrics(metrics: dict, name: str, console) -> None:
 RENDERERS = {"md": to_markdown, "tex": to_latex, "csv": to_csv}
 
 
-def atomic_write_text(path: Path, text: str) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
-
-
 def write_table(table: Table, out_dir: Path, formats: Iterable[str] = FORMATS) -> list[Path]:
-    """Write `<out_dir>/<table.name>.<fmt>` for each file format; returns the paths."""
-    return [atomic_write_text(Path(out_dir) / f"{table.name}.{fmt}", RENDERERS[fmt](table))
+    """Write `<out_dir>/<table.name>.<fmt>` for each file format (atomically); returns the paths."""
+    make_output_dir(out_dir)
+    return [write_text(Path(out_dir) / f"{table.name}.{fmt}", RENDERERS[fmt](table))
             for fmt in formats if fmt in RENDERERS]

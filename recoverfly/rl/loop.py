@@ -9,7 +9,6 @@ RNG states and whatever the caller adds (replay pool, sampler state).
 from __future__ import annotations
 
 import json
-import os
 import random
 import sys
 from pathlib import Path
@@ -18,6 +17,7 @@ import numpy as np
 import torch
 
 from recoverfly.errors import UserError
+from recoverfly.io import append_line, atomic_path, write_text
 from recoverfly.policy.device import format_memory_report, memory_report
 from recoverfly.rl.distributed import DistContext
 from recoverfly.rl.optim import NonFiniteError, build_optimizer, clip_and_check
@@ -107,7 +107,7 @@ class TrainLoop:
         if not self.dist.is_main:
             return
         with (self.out_dir / LOG_FILE).open("a") as fh:
-            fh.write(json.dumps(record, sort_keys=True) + "\n")
+            append_line(fh, json.dumps(record, sort_keys=True) + "\n")
         self.log_lines += 1
         if self._tb_class is not None:
             step = self.log_lines  # the record's line number in log.jsonl
@@ -126,9 +126,7 @@ class TrainLoop:
         kept = path.read_text().splitlines(keepends=True)[:lines] if path.is_file() else []
         self.log_lines = len(kept)
         if self.dist.is_main:
-            tmp = path.with_name(path.name + ".tmp")
-            tmp.write_text("".join(kept))
-            os.replace(tmp, path)
+            write_text(path, "".join(kept))
 
     # -- checkpoints --------------------------------------------------------------------
     def trainable_state(self) -> dict[str, torch.Tensor]:
@@ -149,10 +147,8 @@ class TrainLoop:
             "log_lines": self.log_lines,
             "extra": extra,
         }
-        path = self.out_dir / STATE_FILE
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(state, tmp)
-        os.replace(tmp, path)
+        with atomic_path(self.out_dir / STATE_FILE) as tmp:
+            torch.save(state, tmp)
 
     def has_state(self) -> bool:
         return (self.out_dir / STATE_FILE).is_file()

@@ -22,8 +22,6 @@ and a replay slot takes an active entry of that scene, else the fresh task of th
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -32,6 +30,7 @@ from typing import Any, Literal
 import numpy as np
 
 from recoverfly.errors import CheckpointError
+from recoverfly.io import make_output_dir, write_text
 
 EntryState = Literal["active", "solved", "dropped"]
 STATES: tuple[EntryState, ...] = ("active", "solved", "dropped")
@@ -155,17 +154,9 @@ class FailurePool:
         return pool
 
     def save(self, path: str | Path) -> None:
-        """Write ``replay_pool.json`` atomically (temp file + ``os.replace``)."""
+        """Write ``replay_pool.json`` atomically."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(self.to_json(), f, indent=1)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_text(make_output_dir(path.parent) / path.name, json.dumps(self.to_json(), indent=1))
 
     @classmethod
     def load(cls, path: str | Path, max_attempts: int = 2) -> "FailurePool":
