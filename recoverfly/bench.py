@@ -69,6 +69,29 @@ def _peaks(policy) -> dict:
     return matmul_peak(((1024, 1024, 1024), (1184, hidden, hidden), (1184, hidden, inter)))
 
 
+def _compute_fields(policy, step_name: str, item: str, flops_per_item: float, items: int, seconds: float) -> dict:
+    """The compute and memory figures of a learner benchmark (`bench train` and `bench
+    pretrain` alike): FLOPs per item, the FLOP/s its `items` in `seconds` achieved against the
+    matmul peak measured in the same run, the threads, the peak RSS."""
+    from recoverfly.perf import peak_rss_mib
+
+    peaks = _peaks(policy)
+    rss = peak_rss_mib()
+    achieved = flops_per_item * items / seconds
+    return {
+        "step_name": step_name,
+        "item": item,
+        "flops_per_item": flops_per_item,
+        "achieved_flops_per_s": achieved,
+        "matmul_peak_flops_per_s": peaks["peak"],
+        "matmul_flops_per_s": peaks["flops_per_s"],
+        "share_of_peak": achieved / peaks["peak"],
+        "threads": peaks["threads"],
+        "peak_rss_mib": rss["self"],
+        "peak_rss_children_mib": rss["children"],
+    }
+
+
 class _BackwardOnly:
     """A `TrainLoop` stand-in for counting an update's FLOPs: the backward passes, no
     optimizer step (its cost stays out, as the counter's overhead stays out of the timings)."""
@@ -105,7 +128,7 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
 
     import torch
 
-    from recoverfly.perf import count_flops, peak_rss_mib
+    from recoverfly.perf import count_flops
     from recoverfly.policy.model import enable_lora
     from recoverfly.rl.bc import build_initial_policy
     from recoverfly.rl.loop import TrainLoop, configure_torch
@@ -162,25 +185,12 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     twin = copy.deepcopy(policy)
     flops, _ = count_flops(lambda: ppo_update(twin, rollout.buffer, cfg, _BackwardOnly(twin),
                                               torch.Generator().manual_seed(0), reference=reference_fn(twin, cfg)))
-    flops_per_transition = flops / max(1, len(rollout))
-    peaks = _peaks(policy)
-    rss = peak_rss_mib()
-    achieved = flops_per_transition * steps / update_s
     result = {
         "rollout_env_steps_per_s": steps / roll_s,
         "update_tokens_per_s": tokens / update_s,
         **time_shares(collector.timings["env_s"], collector.timings["policy_s"], roll_s, update_s),
         "transitions": steps,
-        "step_name": "PPO update",
-        "item": "transition",
-        "flops_per_item": flops_per_transition,
-        "achieved_flops_per_s": achieved,
-        "matmul_peak_flops_per_s": peaks["peak"],
-        "matmul_flops_per_s": peaks["flops_per_s"],
-        "share_of_peak": achieved / peaks["peak"],
-        "threads": peaks["threads"],
-        "peak_rss_mib": rss["self"],
-        "peak_rss_children_mib": rss["children"],
+        **_compute_fields(policy, "PPO update", "transition", flops / max(1, len(rollout)), steps, update_s),
     }
     console.print(
         f"rollout        {result['rollout_env_steps_per_s']:.0f} env steps/s ({cfg.ppo.num_envs} envs, policy in the loop)\n"
@@ -202,7 +212,7 @@ def bench_pretrain(cfg: RecoverflyConfig, console: Console | None = None, episod
     import numpy as np
     import torch
 
-    from recoverfly.perf import count_flops, peak_rss_mib
+    from recoverfly.perf import count_flops
     from recoverfly.policy.model import enable_lora
     from recoverfly.rl.bc import _bc_step, bc_epoch, build_initial_policy, demonstration_env, render_demonstrations
     from recoverfly.rl.loop import TrainLoop, configure_torch
@@ -225,7 +235,6 @@ def bench_pretrain(cfg: RecoverflyConfig, console: Console | None = None, episod
         samples = render_demonstrations(cfg, eps, policy.grammar, policy.tokenizer.pad_token_id,
                                         np.random.default_rng(cfg.run.seed), venv=venv)
         render_s = time.perf_counter() - t1
-    t2 = time.perf_counter()
     gen = torch.Generator().manual_seed(cfg.run.seed)
     with tempfile.TemporaryDirectory() as tmp:
         steps = -(-len(samples) // cfg.bc.batch_size)
@@ -239,10 +248,6 @@ def bench_pretrain(cfg: RecoverflyConfig, console: Console | None = None, episod
     twin = copy.deepcopy(policy)
     idx = list(range(min(cfg.bc.batch_size, len(samples))))
     flops, _ = count_flops(lambda: _bc_step(twin, samples, idx, grad=True)[0].backward())
-    flops_per_sample = flops / len(idx)
-    peaks = _peaks(policy)
-    rss = peak_rss_mib()
-    achieved = flops_per_sample * len(samples) / train_s
     result = {
         "episodes": len(eps),
         "samples": len(samples),
@@ -252,16 +257,7 @@ def bench_pretrain(cfg: RecoverflyConfig, console: Console | None = None, episod
         "share_bc_step": train_s / total,
         "share_other": max(0.0, 1 - (render_s + train_s) / total),
         "workers": cfg.run.num_workers,
-        "step_name": "BC step",
-        "item": "sample",
-        "flops_per_item": flops_per_sample,
-        "achieved_flops_per_s": achieved,
-        "matmul_peak_flops_per_s": peaks["peak"],
-        "matmul_flops_per_s": peaks["flops_per_s"],
-        "share_of_peak": achieved / peaks["peak"],
-        "threads": peaks["threads"],
-        "peak_rss_mib": rss["self"],
-        "peak_rss_children_mib": rss["children"],
+        **_compute_fields(policy, "BC step", "sample", flops / len(idx), len(samples), train_s),
     }
     console.print(
         f"render         {result['render_samples_per_s']:.1f} demonstration samples/s ({len(samples)} samples of "

@@ -32,6 +32,12 @@ def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def wrap_bearing(a: float) -> float:
+    """Wrap an angle to (-pi, pi] as atan2 does: the prompt's bearings (rounded as they always
+    were, apart from `wrap_angle`'s, so that every prompt stays the same)."""
+    return math.atan2(math.sin(a), math.cos(a))
+
+
 def kinematic_step(pose: DronePose, dx: float, dz: float, dpsi: float) -> DronePose:
     """Rotate first, then move `dx` along the new heading and `dz` vertically."""
     yaw = wrap_angle(pose.yaw + dpsi)

@@ -11,6 +11,7 @@ import math
 import string
 
 from recoverfly.config.sim import PromptConfig
+from recoverfly.sim.kinematics import wrap_bearing
 
 PROMPT_CHARSET = string.ascii_letters + string.digits + string.punctuation + " "
 _ALLOWED = frozenset(PROMPT_CHARSET)
@@ -26,9 +27,7 @@ def bearing_right_deg(pose: tuple[float, float, float, float], target: tuple[flo
     dx, dy = target[0] - x, target[1] - y
     if math.hypot(dx, dy) < HORIZONTAL_EPS_M:
         return None
-    left = math.atan2(dy, dx) - yaw
-    left = math.atan2(math.sin(left), math.cos(left))
-    return -math.degrees(left)
+    return -math.degrees(wrap_bearing(math.atan2(dy, dx) - yaw))
 
 
 def direction_phrase(bearing_right: float | None) -> str:

@@ -18,10 +18,11 @@ import numpy as np
 from gymnasium import spaces
 
 from recoverfly.sim.objects import COLOURS, SIZES, TRAIN_CATEGORIES, UNSEEN_CATEGORIES
-from recoverfly.sim.prompt import direction_phrase
+from recoverfly.sim.prompt import DIRECTION_PHRASES
 
-# every phrase `direction_phrase` gives, longest first so that "to your left rear" wins over "to your left"
-DIRECTIONS = tuple(sorted({direction_phrase(b) for b in range(-180, 181, 5)} - {""}, key=len, reverse=True))
+# every phrase a prompt can hold, longest first so that "to your left rear" wins over "to your left"
+# (a stable sort of a fixed tuple: the one-hot layout is the same in every process)
+DIRECTIONS = tuple(sorted((p for p in DIRECTION_PHRASES if p), key=len, reverse=True))
 CATEGORIES = TRAIN_CATEGORIES + UNSEEN_CATEGORIES
 VOCABULARIES = (DIRECTIONS, tuple(SIZES), tuple(COLOURS), CATEGORIES)
 
