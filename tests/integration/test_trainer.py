@@ -105,13 +105,14 @@ def test_missing_init_names_the_command(tiny_run, tmp_path):
 @pytest.mark.parametrize("unit", ["episodes", "steps"])
 def test_torchrun_two_processes(tiny_run, tmp_path, unit):
     """2 ranks: both ranks' episodes are gathered; the trainer itself checks at the end that the
-    ranks hold the same weights and failure pool (it fails the run otherwise)."""
+    ranks hold the same weights and failure pool (it fails the run otherwise). `--standalone`:
+    a free rendezvous port, so that two suites can run at once."""
     overrides, _ = tiny_run
     extra = ["ppo.rollout_epochs=1", "run.threads=1"]
     if unit == "steps":  # 2 env slots per rank, 2 steps each
         extra += ["ppo.rollout=steps", "ppo.rollout_batch=8", "ppo.global_batch=4", "ppo.micro_batch=2", "ppo.rollout_epochs=2"]
     sets = [a for o in [*overrides, *extra] for a in ("--set", o)]
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
            "-m", "recoverfly.cli", "train", "--stage", "1", "-c", "tiny", *sets, "--out", str(tmp_path / "ddp")]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)

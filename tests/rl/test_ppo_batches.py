@@ -9,26 +9,12 @@ import math
 import numpy as np
 import pytest
 import torch
+from ppo_fixtures import lora_policy, sampled_buffer, tiny_cfg, train_loop
 
-from recoverfly.config import load_config
-from recoverfly.policy.decode import act
-from recoverfly.policy.inputs import build_inputs
-from recoverfly.policy.model import build_policy, enable_lora
 from recoverfly.rl import log_keys as K
 from recoverfly.rl.buffer import RolloutBuffer
-from recoverfly.rl.loop import TrainLoop
-from recoverfly.rl.optim import split_params
 from recoverfly.rl.ppo import ppo_update
 from recoverfly.rl.trainer import reference_fn
-
-TINY = {
-    "policy.backbone.hidden_size": 32, "policy.backbone.num_layers": 1, "policy.backbone.num_heads": 2,
-    "policy.backbone.intermediate_size": 64, "policy.vision.channels": 8, "policy.vision.tokens_per_view": 2,
-    "policy.value_hidden": 16, "policy.lora.r": 4, "policy.lora.alpha": 8, "sim.image_size": 32,
-}
-PROMPTS = ["Fly forward-right and find the target. The target is a large red bus.",
-           "Fly to your left rear and find the target.",
-           "Fly straight ahead and find the target. The target is a tall green tree."]
 
 
 @pytest.fixture(autouse=True)
@@ -36,65 +22,23 @@ def _one_thread():
     torch.set_num_threads(1)
 
 
-def _cfg(**ppo):
-    return load_config("default", {**TINY, **{f"ppo.{k}": v for k, v in ppo.items()}})
-
-
-def _policy(cfg):
-    torch.manual_seed(0)
-    policy = build_policy(cfg, PROMPTS, seed=0)
-    enable_lora(policy, cfg.policy.lora)
-    with torch.no_grad():  # a non-zero adapter, so the policy differs from its reference
-        for name, p in policy.named_parameters():
-            if "lora_B" in name:
-                p.normal_(0, 0.05)
-    return policy
-
-
-def _buffer(policy, n: int, seed: int = 0) -> RolloutBuffer:
-    """n sampled steps on random images, in episodes of 20 steps (the last one terminal)."""
-    rng = np.random.default_rng(seed)
-    obs = [{"front_rgb": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
-            "down_rgb": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8), "prompt": PROMPTS[i % 3]} for i in range(n)]
-    buf = RolloutBuffer(8)
-    gen = torch.Generator().manual_seed(seed)
-    for start in range(0, n, 40):
-        part = obs[start:start + 40]
-        with torch.no_grad():
-            out = act(policy, build_inputs(policy, part), greedy=False, temperature=0.6, generator=gen)
-        for j, o in enumerate(part):
-            buf.add(o, out.tokens[j], out.mask[j], out.logprobs[j], float(out.values[j]), f"t{start + j}", False)
-    buf.rewards[:n] = torch.from_numpy(rng.normal(0, 1, n))
-    segments = [list(range(s, min(s + 20, n))) for s in range(0, n, 20)]
-    for seg in segments:
-        buf.terminated[seg[-1]] = True
-        buf.next_values[seg[:-1]] = buf.values[seg[1:]]
-    buf.finish(segments, 0.995, 0.97)
-    return buf
-
-
-def _loop(policy, cfg, tmp_path, total_steps: int = 100):
-    return TrainLoop(policy, tmp_path, split_params(policy), {"policy": cfg.ppo.policy_lr, "value": cfg.ppo.value_lr},
-                     cfg.ppo.weight_decay, cfg.ppo.grad_clip, cfg.ppo.warmup_steps, total_steps, cfg.ppo.schedule_decay)
-
-
 def _trainable(policy) -> dict[str, torch.Tensor]:
     return {n: p.detach().clone() for n, p in policy.named_parameters() if p.requires_grad}
 
 
 def _one_step(base, buf, micro: int, tmp_path):
-    cfg = _cfg(rollout_batch=320, global_batch=320, micro_batch=micro, update_epochs=1, policy_lr=1e-3, value_lr=1e-3)
+    cfg = tiny_cfg(rollout_batch=320, global_batch=320, micro_batch=micro, update_epochs=1, policy_lr=1e-3, value_lr=1e-3)
     policy = copy.deepcopy(base)
-    loop = _loop(policy, cfg, tmp_path / f"m{micro}")
+    loop = train_loop(policy, cfg, tmp_path / f"m{micro}")
     metrics = ppo_update(policy, buf, cfg, loop, torch.Generator().manual_seed(1), reference_fn(policy, cfg))
     return _trainable(policy), metrics
 
 
 def test_one_step_accumulated_from_micro_batches_equals_the_whole_batch(tmp_path):
     """320 transitions = one optimizer step, whether as 1 x 320, 40 x 8 or 6 x 48 + 32."""
-    cfg = _cfg(rollout_batch=320, global_batch=320, micro_batch=8)
-    base = _policy(cfg)
-    buf = _buffer(base, 320)
+    cfg = tiny_cfg(rollout_batch=320, global_batch=320, micro_batch=8)
+    base = lora_policy(cfg)
+    buf = sampled_buffer(base, 320)
     start = _trainable(base)
     whole, m_whole = _one_step(base, buf, 320, tmp_path)
     assert m_whole[K.OPTIMIZER_STEPS] == 1 and m_whole[K.MICRO_BATCHES] == 1
@@ -111,13 +55,13 @@ def test_one_step_accumulated_from_micro_batches_equals_the_whole_batch(tmp_path
 
 
 def test_optimizer_steps_are_global_batches_times_passes_and_the_schedule_follows(tmp_path):
-    base_cfg = _cfg(rollout_batch=20, global_batch=6, micro_batch=4, update_epochs=2)
-    base = _policy(base_cfg)
-    buf = _buffer(base, 20)
+    base_cfg = tiny_cfg(rollout_batch=20, global_batch=6, micro_batch=4, update_epochs=2)
+    base = lora_policy(base_cfg)
+    buf = sampled_buffer(base, 20)
     for unit, expected_schedule in (("optimizer_step", 8), ("epoch", 1)):
-        cfg = _cfg(rollout_batch=20, global_batch=6, micro_batch=4, update_epochs=2, lr_schedule_unit=unit)
+        cfg = tiny_cfg(rollout_batch=20, global_batch=6, micro_batch=4, update_epochs=2, lr_schedule_unit=unit)
         policy = copy.deepcopy(base)
-        loop = _loop(policy, cfg, tmp_path / unit)
+        loop = train_loop(policy, cfg, tmp_path / unit)
         metrics = ppo_update(policy, buf, cfg, loop, torch.Generator().manual_seed(1))
         assert metrics[K.OPTIMIZER_STEPS] == math.ceil(20 / 6) * 2 == 8
         assert metrics[K.MICRO_BATCHES] == (2 + 2 + 2 + 1) * 2  # 6, 6, 6, 2 -> micro-batches of <= 4
@@ -138,12 +82,12 @@ def test_each_pass_reads_every_transition_once_in_global_then_micro_batches():
 
 
 def test_critic_warmup_trains_the_value_head_only(tmp_path):
-    cfg = _cfg(rollout_batch=40, global_batch=20, micro_batch=10, update_epochs=1, value_lr=1e-2)
-    policy = _policy(cfg)
-    buf = _buffer(policy, 40)
+    cfg = tiny_cfg(rollout_batch=40, global_batch=20, micro_batch=10, update_epochs=1, value_lr=1e-2)
+    policy = lora_policy(cfg)
+    buf = sampled_buffer(policy, 40)
     value_names = {n for n, _ in policy.named_parameters() if n.startswith("value_head.")}
     before = _trainable(policy)
-    metrics = ppo_update(policy, buf, cfg, _loop(policy, cfg, tmp_path), torch.Generator().manual_seed(1),
+    metrics = ppo_update(policy, buf, cfg, train_loop(policy, cfg, tmp_path), torch.Generator().manual_seed(1),
                          reference_fn(policy, cfg), value_only=True)
     after = _trainable(policy)
     assert metrics[K.VALUE_ONLY] is True and metrics[K.OPTIMIZER_STEPS] == 2
