@@ -25,6 +25,7 @@ from typing import Any, Iterable, Sequence
 import yaml
 from rich.text import Text
 
+from recoverfly.config.data import DataConfig
 from recoverfly.errors import DataError, MissingPrerequisite, UserError
 from recoverfly.io import make_output_dir, write_text
 from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, TEST_SPLIT_NAMES, read_episode_results, read_jsonl, read_metrics
@@ -58,6 +59,7 @@ class Section:
 
     heading: str
     tables: list[Table] = field(default_factory=list)
+    intro: list[str] = field(default_factory=list)  # lines right under the heading
     figures: list[Path] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     evidence: dict[str, Any] = field(default_factory=dict)  # what the claims table reads (report/claims.py)
@@ -190,6 +192,9 @@ def main_section(run_dir: Path, prefix: str = "", seeds: Seeds = None, fig_dir: 
     if not present:
         raise MissingPrerequisite(f"{eval_dir}: no evaluation results (metrics.json) — run `recoverfly evaluate` first")
     section = Section(f"Main results ({run_dir})")
+    scale = run_scale(run_dir)
+    if scale:
+        section.intro.append(scale)
     for split in EVAL_SPLIT_NAMES:
         if any(split in e.metrics for e in present):
             table = main_table(split, entries, seeds)
@@ -472,6 +477,30 @@ def _dataset_dir(run_dir: Path) -> Path:
     return run_dir / "data"
 
 
+def run_scale(run_dir: Path) -> str | None:
+    """What a run was: its preset and episode counts next to the paper's, so that a small run
+    reads as one; None when the run saved no config.yaml or no dataset manifest."""
+    config_path, manifest_path = Path(run_dir) / "config.yaml", _dataset_dir(Path(run_dir)) / "manifest.json"
+    if not (config_path.is_file() and manifest_path.is_file()):
+        return None
+    config = yaml.safe_load(config_path.read_text()) or {}
+    try:
+        counts = {split: int(v["count"]) for split, v in _read_json(manifest_path)["splits"].items()}
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise DataError(f"{manifest_path}: no per-split episode counts ({exc})") from None
+    paper = DataConfig()  # the code defaults are the paper's counts
+    paper_train = sum(paper.common_counts) + sum(paper.rare_counts)
+    seen, umap, uobj = (counts.get(f"test-{s}", 0) for s in TEST_SPLIT_NAMES)
+    seeds = (config.get("eval") or {}).get("seeds") or []
+    share = counts.get("train", 0) / paper_train
+    small = share < 1 or (seen, umap, uobj) < (paper.test_seen, paper.test_unseen_map, paper.test_unseen_object)
+    kind = "A small-scale run" if small else "A run at the paper's scale"
+    return (f"{kind}: preset `{config.get('preset', '?')}`, {counts.get('train', 0)} training episodes "
+            f"({share:.0%} of the paper's {paper_train}), test episodes per evaluation seed {seen} / {umap} / {uobj} "
+            f"(seen / unseen map / unseen object; the paper's {paper.test_seen} / {paper.test_unseen_map} / "
+            f"{paper.test_unseen_object}), {len(seeds)} evaluation seed{'s' if len(seeds) != 1 else ''}.")
+
+
 def training_figures(run_dir: Path, fig_dir: Path, rare_threshold: int | None = None) -> Section:
     """Learning curves, Figures 6, 7 and 9 from a run dir's stage logs (Figures 6 and 7 of its
     first training seed), replay pool and dataset manifest, and the trajectory figure; the
@@ -552,6 +581,8 @@ def report_markdown(sections: Iterable[Section], out_dir: Path) -> str:
     lines = ["# RecoverFly report", ""]
     for s in sections:
         lines += [f"## {s.heading}", ""]
+        if s.intro:
+            lines += [*s.intro, ""]
         for t in s.tables:
             lines += [to_markdown(t), ""]
         for f in s.figures:

@@ -223,3 +223,28 @@ def test_sweep_report_compares_every_setting_with_init(tmp_path):
     assert "| lr 2e-3 − BC init (AerialVLA analogue) | -25.00 [" in diffs
     assert "- lr 1e-3: critic explained variance per update 0.12, -0.50 (training rollouts" in md
     assert "lr 2e-3: critic" not in md  # no log, no line
+
+
+def test_report_says_the_runs_scale(tmp_path, run_dir):
+    """report.md names the run's preset and episode counts next to the paper's, so a small run
+    reads as one; a run that saved no config.yaml gets no such line."""
+    import yaml
+
+    report("all", [run_dir], tmp_path / "bare")
+    assert "small-scale" not in (tmp_path / "bare" / "report.md").read_text()
+    (run_dir / "config.yaml").write_text(yaml.safe_dump({"preset": "quickstart", "eval": {"seeds": [1]}}))
+    counts = {"train": 791, "test-seen": 60, "test-unseen-map": 20, "test-unseen-object": 20, "val": 40}
+    manifest = json.loads((run_dir / "data" / "manifest.json").read_text())
+    for split, n in counts.items():
+        manifest["splits"].setdefault(split, {})["count"] = n
+    (run_dir / "data" / "manifest.json").write_text(json.dumps(manifest))
+    report("all", [run_dir], tmp_path / "report")
+    text = (tmp_path / "report" / "report.md").read_text()
+    line = ("A small-scale run: preset `quickstart`, 791 training episodes (10% of the paper's 7922), test episodes "
+            "per evaluation seed 60 / 20 / 20 (seen / unseen map / unseen object; the paper's 1418 / 958 / 629), "
+            "1 evaluation seed.")
+    assert f"## Main results ({run_dir})\n\n{line}\n" in text
+    del manifest["splits"]["train"]["count"]
+    (run_dir / "data" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match="no per-split episode counts"):
+        report("all", [run_dir], tmp_path / "report3")
