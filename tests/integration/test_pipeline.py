@@ -35,6 +35,7 @@ def test_pipeline_runs_skips_and_reruns_only_dependents(tmp_path):
     assert (run_dir / "stage1" / "policy").is_dir() and (run_dir / "stage2" / "policy").is_dir()
     report = (run_dir / "report" / "report.md").read_text()
     assert "RecoverFly" in report and "Expert" in report
+    assert "A small-scale run: preset `tiny`, 82 training episodes (1% of the paper's 7922)" in report
 
     before = mtimes(run_dir)
     res = pipeline(run_dir)
