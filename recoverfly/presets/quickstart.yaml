@@ -31,3 +31,5 @@ replay:
   seed_episodes: 8
 run:
   num_workers: 2       # env workers: on 2 cores the renders of two envs run side by side
+  threads: 1           # with the two workers, more learner threads oversubscribe 2 cores (measured:
+                       # 2 threads on the shared machine took 5x the CPU time of BC at 1 thread)
