@@ -143,10 +143,12 @@ def study_comparisons(kind: str, init: Entry, variants: Sequence[Entry]) -> list
 
 
 def differences(section: Section, name: str, title: str, comparisons: Sequence[Comparison],
-                fig_dir: Path | None, metrics: Sequence[str] = ("SR",), seeds: Seeds = None) -> Table:
+                fig_dir: Path | None, metrics: Sequence[str] = ("SR",), seeds: Seeds = None,
+                splits: Sequence[str] = TEST_SPLIT_NAMES) -> Table:
     """The comparison table of a section (+ its forest plot under `fig_dir`), its estimates
     kept as claims evidence."""
-    table = comparison_table(name, title, comparisons, metrics, seeds)
+    table = comparison_table(name, title, comparisons, metrics, seeds, with_avg=tuple(splits) == TEST_SPLIT_NAMES,
+                             splits=splits)
     section.tables.append(table)
     section.evidence[table.name] = table.estimates
     items = [(f"{r.label} · {c.label}", cell.value, *cell.ci) for r in table.rows
@@ -257,7 +259,12 @@ def sweep_section(study_dir: Path, seeds: Seeds = None, fig_dir: Path | None = N
     study = load_study(study_dir)
     init, variants = init_entry(study_dir, study), variant_entries(study_dir, study)
     section = Section(f"Settings sweep ({study_dir})", [_named(sweep_table(variants, seeds, init=init), study)])
-    _study_differences(section, study, "sweep", init, variants, fig_dir, seeds)
+    # The differences on the splits the sweep was evaluated on (val, where settings are chosen)
+    evaluated = [s for s in EVAL_SPLIT_NAMES if init.metrics and s in init.metrics] or list(TEST_SPLIT_NAMES)
+    comparisons = study_comparisons("sweep", init, variants) if variants else []
+    if comparisons:
+        differences(section, _named(Table("differences", "", []), study).name, "Settings sweep: paired differences",
+                    comparisons, fig_dir, seeds=seeds, splits=evaluated)
     for v in study["variants"]:
         for seed, sdir in seed_runs(Path(study_dir) / v["name"]).items():
             logs, _ = stage_logs(sdir)

@@ -510,13 +510,14 @@ class Comparison:
 
 
 def comparison_table(name: str, title: str, comparisons: Sequence[Comparison], metrics: Sequence[str] = ("SR",),
-                     seeds: Sequence[str] | None = None, with_avg: bool = True) -> Table:
+                     seeds: Sequence[str] | None = None, with_avg: bool = True,
+                     splits: Sequence[str] = TEST_SPLIT_NAMES) -> Table:
     """Paired differences with 95% CIs and paired permutation-test p-values: one row per
     comparison and metric, one column per split (+ Avg. of the splits' differences). Needs the
     episode results of both sides; a cell without them shows "–" and the row says why."""
     entries = [e for c in comparisons for e in (c.new, c.base)]
     refs = _refs_by_split(entries, seeds)
-    splits = list(TEST_SPLIT_NAMES)
+    splits = list(splits)  # the test splits; a sweep on val passes ("val",)
     columns = [Column("comparison", "Comparison", align="left")]
     columns += [Column(s, SPLIT_LABELS[s], signed=True) for s in splits]
     if with_avg:

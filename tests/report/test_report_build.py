@@ -248,3 +248,21 @@ def test_report_says_the_runs_scale(tmp_path, run_dir):
     (run_dir / "data" / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(DataError, match="no per-split episode counts"):
         report("all", [run_dir], tmp_path / "report3")
+
+
+def test_a_sweep_on_val_compares_on_val(tmp_path):
+    def val_only(pattern):
+        return [dict(r, split="val", episode_id=r["episode_id"].replace("test-seen", "val"))
+                for r in episodes(pattern) if r["split"] == "test-seen"]
+
+    study = tmp_path / "sweep"
+    study.mkdir()
+    (study / "study.json").write_text(json.dumps({"study": "val_sweep", "kind": "sweep", "variants": [
+        {"name": "a", "label": "lr 1e-3"}]}))
+    write_eval(study / "init", "init", val_only(lambda s, i, seed: i == 0))
+    write_eval(study / "a", "final", val_only(lambda s, i, seed: i < 3))
+    report("sweep", [study], tmp_path / "out", formats=["md"])
+    diffs = (tmp_path / "out" / "val_sweep_differences.md").read_text()
+    header = next(l for l in diffs.splitlines() if l.startswith("| Comparison"))
+    assert header == "| Comparison | Val |"
+    assert re.search(r"\| lr 1e-3 − BC init \(AerialVLA analogue\) \| \+50\.00 \[\S+, \S+\] p \d\.\d{3} \|", diffs)
