@@ -224,11 +224,15 @@ def main_section(run_dir: Path, prefix: str = "", seeds: Seeds = None, fig_dir: 
 
 
 def _study_differences(section: Section, study: dict[str, Any], kind: str, init: Entry | None,
-                       variants: list[Entry], fig_dir: Path | None, seeds: Seeds) -> None:
+                       variants: list[Entry], fig_dir: Path | None, seeds: Seeds, title: str | None = None,
+                       splits: list[str] | None = None) -> None:
+    """The study's paired comparisons (`study_comparisons`) as a differences table, on `splits`
+    (default: the test splits)."""
     comparisons = study_comparisons(kind, init, variants) if variants else []
     if comparisons:
         differences(section, _named(Table("differences", "", []), study).name,
-                    f"{str(study['study']).capitalize()}: paired differences", comparisons, fig_dir, seeds=seeds)
+                    title or f"{str(study['study']).capitalize()}: paired differences", comparisons, fig_dir,
+                    seeds=seeds, splits=splits or TEST_SPLIT_NAMES)
 
 
 def ablations_section(study_dir: Path, seeds: Seeds = None, fig_dir: Path | None = None) -> Section:
@@ -261,10 +265,8 @@ def sweep_section(study_dir: Path, seeds: Seeds = None, fig_dir: Path | None = N
     section = Section(f"Settings sweep ({study_dir})", [_named(sweep_table(variants, seeds, init=init), study)])
     # The differences on the splits the sweep was evaluated on (val, where settings are chosen)
     evaluated = [s for s in EVAL_SPLIT_NAMES if init.metrics and s in init.metrics] or list(TEST_SPLIT_NAMES)
-    comparisons = study_comparisons("sweep", init, variants) if variants else []
-    if comparisons:
-        differences(section, _named(Table("differences", "", []), study).name, "Settings sweep: paired differences",
-                    comparisons, fig_dir, seeds=seeds, splits=evaluated)
+    _study_differences(section, study, "sweep", init, variants, fig_dir, seeds, "Settings sweep: paired differences",
+                       evaluated)
     for v in study["variants"]:
         for seed, sdir in seed_runs(Path(study_dir) / v["name"]).items():
             logs, _ = stage_logs(sdir)

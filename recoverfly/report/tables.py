@@ -299,11 +299,17 @@ def full_sr(entry: Entry, split: str, ref: SplitRef) -> tuple[float | None, floa
     return full.get("SR"), (full.get("SR_std") if _seed_count(block) > 1 else None), note
 
 
+def _row_splits(splits: Sequence[str]) -> list[str]:
+    """The SR columns' order: the test splits of `splits`, "avg" over them (only when all three
+    are there), then the others (val)."""
+    tests = [s for s in TEST_SPLIT_NAMES if s in splits]
+    avg = ["avg"] if len(tests) == len(TEST_SPLIT_NAMES) else []
+    return tests + avg + [s for s in splits if s not in TEST_SPLIT_NAMES]
+
+
 def _sr_columns(splits: Sequence[str], group: str = "") -> list[Column]:
     """A column per test split, Avg. over them, then Val when `splits` has it."""
-    cols = [Column(s, SPLIT_LABELS[s], group, "higher") for s in TEST_SPLIT_NAMES]
-    return cols + [Column("avg", "Avg.", group, "higher")] + [
-        Column(s, SPLIT_LABELS[s], group, "higher") for s in splits if s not in TEST_SPLIT_NAMES]
+    return [Column(s, "Avg." if s == "avg" else SPLIT_LABELS[s], group, "higher") for s in _row_splits(splits)]
 
 
 def _sr_row(entry: Entry, refs: Mapping[str, SplitRef], base: list[float | None] | None,
@@ -312,7 +318,7 @@ def _sr_row(entry: Entry, refs: Mapping[str, SplitRef], base: list[float | None]
     unweighted Avg. over them (None unless every test split is there; its CI resamples each
     split's tasks), then val if `refs` has it, and notes (the order of `_sr_columns`)."""
     values, stds, ests, notes = [], [], [], []
-    splits = [*TEST_SPLIT_NAMES, "avg", *(s for s in refs if s not in TEST_SPLIT_NAMES)]
+    splits = _row_splits(list(refs))
     for split in splits:
         if split == "avg":
             tests = values[:len(TEST_SPLIT_NAMES)]
@@ -341,9 +347,12 @@ def _sr_row(entry: Entry, refs: Mapping[str, SplitRef], base: list[float | None]
 
 
 def table_splits(entries: Sequence[Entry]) -> tuple[str, ...]:
-    """The test splits, then `val` where any entry was evaluated on it (never in Avg.)."""
+    """The test splits, then `val` where any entry was evaluated on it (never in Avg.); a table
+    of entries evaluated on val alone (a settings sweep) has no test-split columns."""
     has_val = any(e.metrics and "val" in e.metrics for e in entries)
-    return (*TEST_SPLIT_NAMES, "val") if has_val else TEST_SPLIT_NAMES
+    has_test = any(e.metrics and any(s in e.metrics for s in TEST_SPLIT_NAMES) for e in entries)
+    tests = TEST_SPLIT_NAMES if has_test or not has_val else ()
+    return (*tests, "val") if has_val else tests
 
 
 def _refs_by_split(entries: Sequence[Entry], seeds: Sequence[int | str] | None) -> dict[str, SplitRef]:

@@ -266,3 +266,7 @@ def test_a_sweep_on_val_compares_on_val(tmp_path):
     header = next(l for l in diffs.splitlines() if l.startswith("| Comparison"))
     assert header == "| Comparison | Val |"
     assert re.search(r"\| lr 1e-3 − BC init \(AerialVLA analogue\) \| \+50\.00 \[\S+, \S+\] p \d\.\d{3} \|", diffs)
+    table = (tmp_path / "out" / "val_sweep_sweep.md").read_text()
+    header = next(l for l in table.splitlines() if l.startswith("| Setting"))
+    assert header == "| Setting | Val |"  # no empty test-split columns for a val-only sweep
+    assert "no results" not in table
