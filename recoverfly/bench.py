@@ -157,7 +157,7 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
 
     factory = lambda num_envs, episode_source: VectorEnv(cfg, num_envs=num_envs, num_workers=cfg.run.num_workers,
                                                         episode_source=episode_source, scene_lookup=scene_lookup,
-                                                        object_builder=object_builder)
+                                                        object_builder=object_builder, groups=cfg.ppo.pipeline_stages)
 
     reference = reference_fn(policy, cfg)
 
@@ -169,6 +169,7 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
                          planned_optimizer_steps(cfg), 1.0)
         roll_s = update_s = 0.0
         steps = tokens = 0
+        collector.venv().busy_seconds()  # from here on: the envs' own time, per backend
         for _ in range(epochs):
             t0 = time.perf_counter()
             rollout = collector.collect_epoch(next_task, cfg.ppo.rollout_batch, cfg.ppo.rollout, cfg.ppo.gamma,
@@ -179,6 +180,7 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
             roll_s += t1 - t0
             steps += len(rollout)
             tokens += int(rollout.buffer.mask.sum()) * metrics[log_keys.PASSES]
+        busy = collector.venv().busy_seconds()
     collector.close()
     # The FLOPs of one update, counted on a copy over the last rollout (the counter's own
     # overhead stays out of the timed updates); every update has the same work per transition.
@@ -189,6 +191,10 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
         "rollout_env_steps_per_s": steps / roll_s,
         "update_tokens_per_s": tokens / update_s,
         **time_shares(collector.timings["env_s"], collector.timings["policy_s"], roll_s, update_s),
+        # the simulator's own share: each env backend's time inside its envs over the wall time
+        # (with pipeline stages the main process waits less than the envs work)
+        "env_busy_shares": [b / (roll_s + update_s) for b in busy],
+        "pipeline_stages": cfg.ppo.pipeline_stages,
         "transitions": steps,
         **_compute_fields(policy, "PPO update", "transition", flops / max(1, len(rollout)), steps, update_s),
     }
@@ -196,7 +202,10 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
         f"rollout        {result['rollout_env_steps_per_s']:.0f} env steps/s ({cfg.ppo.num_envs} envs, policy in the loop)\n"
         f"PPO update     {result['update_tokens_per_s']:.0f} action tokens/s\n"
         f"time shares    env {100 * result['share_env']:.0f}%  policy inference {100 * result['share_policy_inference']:.0f}%  "
-        f"update {100 * result['share_update']:.0f}%  other {100 * result['share_other']:.0f}%\n"
+        f"update {100 * result['share_update']:.0f}%  other {100 * result['share_other']:.0f}% (the main process: "
+        f"waiting for the envs, sampling, updating, the rest)\n"
+        f"env busy       {', '.join(f'{100 * b:.0f}%' for b in result['env_busy_shares'])} of the wall time inside "
+        f"the envs, per env backend ({cfg.ppo.pipeline_stages} pipeline stage(s), {cfg.run.num_workers} workers)\n"
         + _compute_lines(result),
         soft_wrap=True,
     )

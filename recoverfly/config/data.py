@@ -92,5 +92,8 @@ class EvalConfig(Section):
     greedy: bool = True
     temperature: float = Field(1.0, gt=0)
     num_envs: int = Field(8, ge=1, description="episodes stepped together (batched policy)")
+    pipeline_stages: int = Field(
+        2, ge=1, description="slot groups stepped in alternation: one group's env step runs in its workers while "
+        "the policy acts for the next; a batching choice like num_envs (each episode's result is its own)")
     fixed_command: tuple[float, float, float] = (2.5, 0.0, 0.0)
     start_jitter_m: float = Field(0.5, ge=0, description="each seed shifts the start by up to this")

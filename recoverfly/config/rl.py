@@ -44,6 +44,10 @@ class PPOConfig(Section):
     critic_warmup_epochs: int = Field(0, ge=0, description="first rollout epochs of a stage that train the value "
                                                           "head only (the policy is not updated); 0: none")
     num_envs: int = Field(8, ge=1)
+    pipeline_stages: int = Field(
+        2, ge=1, description="env slot groups stepped in alternation (RLinf rollout.pipeline_stage_num): one "
+        "group's env step runs in its workers while the policy samples the next group's actions; 1: all slots in "
+        "lockstep (tiny/default: the published results). Results depend on it, never on the worker count")
     temperature: float = Field(0.6, gt=0)
     gamma: float = Field(0.995, gt=0, le=1)
     lam: float = Field(0.97, ge=0, le=1)

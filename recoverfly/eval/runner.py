@@ -109,37 +109,51 @@ def run_jobs(
     factory = env_factory or VectorEnv
     played = 0
     venv = factory(cfg, num_envs=n, num_workers=cfg.run.num_workers if num_workers is None else num_workers,
-                   episode_source=source, rules=episode_rules(cfg))
+                   episode_source=source, rules=episode_rules(cfg), groups=cfg.eval.pipeline_stages)
+
+    def take(slots: list[int], flying: dict[int, list], finished: dict[int, Job | None], result) -> None:
+        """One group step's results: a result line per ended episode, the path of the others."""
+        nonlocal played
+        step_obs, _, _, _, infos = result
+        for slot in slots:  # a worker crash is invisible here: VectorEnv replays its episodes
+            observations[slot] = step_obs[slot]
+            info = infos[slot]
+            if "episode" in info:
+                path = flying[slot]
+                path.append(_xyz(info["final_info"]["position"]))
+                line = result_line(finished[slot], info["episode"], info["final_info"])
+                if save_paths:
+                    line["trajectory"] = path
+                if watch is not None:
+                    watch(finished[slot], info["final_observation"], path, True)
+                on_result(line)
+                played += 1
+            else:
+                paths[slot].append(_xyz(info["position"]))
+            if watch is not None and observations[slot] is not None:
+                watch(current[slot], observations[slot], paths[slot], False)
+
     with venv:
-        finished: dict[int, Job | None] = {}
         observations = venv.reset()
         if watch is not None:
             for slot, obs in enumerate(observations):
                 if obs is not None:
                     watch(current[slot], obs, paths[slot], False)
-        while any(obs is not None for obs in observations):
-            slots = [i for i, obs in enumerate(observations) if obs is not None]
-            acts = agent.act(slots, [observations[i] for i in slots])
-            actions: list[dict | None] = [None] * n
-            for slot, action in zip(slots, acts):
-                actions[slot] = action
-            finished = {slot: current.get(slot) for slot in slots}
-            flying = {slot: paths[slot] for slot in slots}  # an auto-reset gives the slot a new list
-            observations, _, _, _, infos = venv.step(actions)
-            for slot in slots:  # a worker crash is invisible here: VectorEnv replays its episodes
-                info = infos[slot]
-                if "episode" in info:
-                    path = flying[slot]
-                    path.append(_xyz(info["final_info"]["position"]))
-                    line = result_line(finished[slot], info["episode"], info["final_info"])
-                    if save_paths:
-                        line["trajectory"] = path
-                    if watch is not None:
-                        watch(finished[slot], info["final_observation"], path, True)
-                    on_result(line)
-                    played += 1
-                else:
-                    paths[slot].append(_xyz(info["position"]))
-                if watch is not None and observations[slot] is not None:
-                    watch(current[slot], observations[slot], paths[slot], False)
+        # group after group (`eval.pipeline_stages`): a group's step runs in its workers while
+        # the agent acts for the next one; with one group, the lockstep loop
+        inflight: dict[int, tuple] = {}
+        while True:
+            for g, members in enumerate(venv.groups):
+                if g in inflight:
+                    take(*inflight.pop(g), venv.step_wait())
+                slots = [i for i in members if observations[i] is not None]
+                if not slots:
+                    continue
+                acts = agent.act(slots, [observations[i] for i in slots])
+                finished = {slot: current.get(slot) for slot in slots}
+                flying = {slot: paths[slot] for slot in slots}  # an auto-reset gives the slot a new list
+                venv.step_async(dict(zip(slots, acts)))
+                inflight[g] = (slots, flying, finished)
+            if not inflight:
+                break
     return played

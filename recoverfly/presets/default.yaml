@@ -37,6 +37,8 @@ ppo:
   reference_pass: micro_batch  # the published results: the reference recomputed per micro-batch (the code default
                                # and `paper`: once per rollout epoch, 1/passes of the reference's cost)
   num_envs: 16
+  pipeline_stages: 1  # the published results: all slots in lockstep (code default and `paper`: 2 groups
+                      # in alternation, one stepping in its workers while the policy samples the other)
   policy_lr: 2.0e-3    # chosen among 3e-4 / 1e-3 / 2e-3 (see README): smaller moves too little in 8 updates
   value_lr: 1.0e-3
   warmup_steps: 2

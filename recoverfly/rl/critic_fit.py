@@ -43,7 +43,8 @@ def critic_fit(cfg: RecoverflyConfig, policy: Path, split: str = "val", max_epis
         return None if episode is None else (episode, False)
 
     factory = venv_factory or (lambda num_envs, episode_source: VectorEnv(
-        cfg, num_envs=num_envs, num_workers=cfg.run.num_workers, episode_source=episode_source))
+        cfg, num_envs=num_envs, num_workers=cfg.run.num_workers, episode_source=episode_source,
+        groups=cfg.ppo.pipeline_stages))
     collector = Collector(model, factory, max(1, min(cfg.ppo.num_envs, len(episodes))), cfg.ppo.temperature,
                           torch.Generator().manual_seed(seed))
     try:

@@ -115,14 +115,13 @@ class Collector:
         """Play complete episodes until >= min_transitions steps (then finish those in flight)."""
         if self._flights:
             raise RuntimeError("episodes from collect_steps are in flight: finish the stage in steps mode")
-        steps = {"n": 0, "rounds": 0}
+        steps = {"n": 0}
 
         def gated() -> tuple[EpisodeRecord, bool] | None:
             return next_task() if steps["n"] < min_transitions else None
 
         self._start(gated)
-        return self._gather(lambda: any(o is not None for o in self._obs), steps, gamma, lam,
-                            capacity=min(min_transitions, 512))
+        return self._gather(lambda rounds: True, steps, gamma, lam, capacity=min(min_transitions, 512))
 
     def collect_steps(self, next_task: TaskDraw, steps_per_slot: int, gamma: float, lam: float) -> Rollout:
         """Step every slot `steps_per_slot` times (idle slots: none), cutting running episodes."""
@@ -130,12 +129,9 @@ class Collector:
             self._next_task = next_task
         else:
             self._start(next_task)
-        steps = {"n": 0, "rounds": 0}
-
-        def more() -> bool:
-            return steps["rounds"] < steps_per_slot and any(o is not None for o in self._obs)
-
-        return self._gather(more, steps, gamma, lam, capacity=steps_per_slot * self.num_envs)
+        steps = {"n": 0}
+        return self._gather(lambda rounds: rounds < steps_per_slot, steps, gamma, lam,
+                            capacity=steps_per_slot * self.num_envs)
 
     # -- resume ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -155,7 +151,9 @@ class Collector:
     # -- the loop -------------------------------------------------------------------------
     def _start(self, next_task: TaskDraw) -> None:
         self._next_task = next_task
+        t0 = time.perf_counter()
         self._obs = self.venv().reset()
+        self.timings["env_s"] += time.perf_counter() - t0  # the first scenes' set-up is env work too
         self._flights = {}
         for slot, o in enumerate(self._obs):
             if o is not None:
@@ -163,61 +161,37 @@ class Collector:
                 self._flights[slot] = _Flight(task, replay)
 
     @torch.no_grad()
-    def _gather(self, more: Callable[[], bool], steps: dict, gamma: float, lam: float, capacity: int) -> Rollout:
-        from recoverfly.policy.decode import act
-        from recoverfly.policy.inputs import build_inputs
-
+    def _gather(self, more: Callable[[int], bool], steps: dict, gamma: float, lam: float, capacity: int) -> Rollout:
+        """Step the running slots while `more(rounds the group has stepped)`, group after group
+        (`VectorEnv.groups`, the pipeline stages): a group's step runs in its workers while the
+        policy decodes the next group, and each group's results are taken in before it decodes
+        again. With one group this is the lockstep loop. `steps["n"]`: transitions so far."""
         venv = self.venv()
         rollout = Rollout(RolloutBuffer(capacity))
-        buf = rollout.buffer
         segments: list[tuple[list[int], dict | None]] = []  # (buffer rows of a trajectory part, bootstrap obs)
         was_training = self.policy.training
         self.policy.eval()
-        while more():
-            observations = self._obs
-            slots = [i for i, o in enumerate(observations) if o is not None]
-            obs_batch = [policy_obs(observations[i]) for i in slots]
-            t0 = time.perf_counter()
-            out = act(self.policy, build_inputs(self.policy, obs_batch), greedy=False,
-                      temperature=self.temperature, generator=self.generator)
-            actions: list[dict | None] = [None] * len(observations)
-            for j, slot in enumerate(slots):
-                actions[slot] = out.actions[j]
-                flight = self._flights[slot]
-                flight.traj.append(buf.add(obs_batch[j], out.tokens[j], out.mask[j], out.logprobs[j],
-                                           float(out.values[j]), flight.task.id, bool(out.actions[j]["invalid"]),
-                                           visual=None if out.visual is None else out.visual[j]))
-            t1 = time.perf_counter()
-            self._obs, rewards, terminated, truncated, infos = venv.step(actions)
-            self.timings["policy_s"] += t1 - t0
-            self.timings["env_s"] += time.perf_counter() - t1
-            steps["n"] += len(slots)
-            steps["rounds"] += 1
-            for slot in slots:
-                info, flight = infos[slot], self._flights[slot]  # (a worker crash is replayed away)
-                row = flight.traj[-1]
-                reward = float(rewards[slot])
-                buf.rewards[row] = reward
-                buf.events[row] = (info.get("final_info") or info).get("event")
-                flight.actions.append(actions[slot])
-                flight.ret += reward
-                rollout.invalid_actions += int(buf.invalid[row])
-                if "episode" not in info:
+        groups = venv.groups
+        inflight: dict[int, tuple[list[int], list]] = {}  # group -> (its stepped slots, their actions)
+        rounds = [0] * len(groups)
+        while True:
+            for g, members in enumerate(groups):
+                if g in inflight:
+                    t0 = time.perf_counter()
+                    result = venv.step_wait()
+                    self.timings["env_s"] += time.perf_counter() - t0
+                    self._absorb(rollout, segments, *inflight.pop(g), result, steps)
+                    rounds[g] += 1
+                slots = [i for i in members if self._obs[i] is not None]
+                if not slots or not more(rounds[g]):
                     continue
-                term, trunc = bool(terminated[slot]), bool(truncated[slot])
-                buf.terminated[row], buf.truncated[row] = term, trunc
-                summary = info["episode"]
-                rollout.outcomes.append(EpisodeOutcome(
-                    task_id=flight.task.id, scene=flight.task.scene, replay=flight.replay,
-                    success=bool(summary["success"]), termination=summary["termination"] or "timeout",
-                    steps=len(flight.actions), ret=flight.ret,
-                ))
-                final_obs = policy_obs(info["final_observation"]) if trunc and not term else None
-                segments.append((flight.traj, final_obs))
-                del self._flights[slot]
-                if self._obs[slot] is not None:  # auto-reset into the slot's next task
-                    task, replay = self._slot_task[slot]
-                    self._flights[slot] = _Flight(task, replay)
+                inflight[g] = (slots, self._decode(rollout.buffer, slots))
+                t0 = time.perf_counter()
+                venv.step_async({slot: a for slot, a in zip(slots, inflight[g][1])})
+                self.timings["env_s"] += time.perf_counter() - t0
+            if not inflight:
+                break
+        buf = rollout.buffer
         for slot, flight in sorted(self._flights.items()):  # the epoch cuts the running episodes
             if flight.traj:
                 buf.cut[flight.traj[-1]] = True
@@ -227,6 +201,56 @@ class Collector:
         buf.finish([rows for rows, _ in segments], gamma, lam)
         self.policy.train(was_training)
         return rollout
+
+    def _decode(self, buf: RolloutBuffer, slots: list[int]) -> list[dict]:
+        """Sample the slots' actions and append their steps to the buffer (rewards come later)."""
+        from recoverfly.policy.decode import act
+        from recoverfly.policy.inputs import build_inputs
+
+        t0 = time.perf_counter()
+        obs_batch = [policy_obs(self._obs[i]) for i in slots]
+        out = act(self.policy, build_inputs(self.policy, obs_batch), greedy=False,
+                  temperature=self.temperature, generator=self.generator)
+        for j, slot in enumerate(slots):
+            flight = self._flights[slot]
+            flight.traj.append(buf.add(obs_batch[j], out.tokens[j], out.mask[j], out.logprobs[j],
+                                       float(out.values[j]), flight.task.id, bool(out.actions[j]["invalid"]),
+                                       visual=None if out.visual is None else out.visual[j]))
+        self.timings["policy_s"] += time.perf_counter() - t0
+        return out.actions
+
+    def _absorb(self, rollout: Rollout, segments: list, slots: list[int], actions: list, result, steps: dict) -> None:
+        """Record one group step's rewards and events, and close the episodes it ended."""
+        buf = rollout.buffer
+        observations, rewards, terminated, truncated, infos = result
+        for slot in slots:
+            self._obs[slot] = observations[slot]
+        steps["n"] += len(slots)
+        for slot, action in zip(slots, actions):
+            info, flight = infos[slot], self._flights[slot]  # (a worker crash is replayed away)
+            row = flight.traj[-1]
+            reward = float(rewards[slot])
+            buf.rewards[row] = reward
+            buf.events[row] = (info.get("final_info") or info).get("event")
+            flight.actions.append(action)
+            flight.ret += reward
+            rollout.invalid_actions += int(buf.invalid[row])
+            if "episode" not in info:
+                continue
+            term, trunc = bool(terminated[slot]), bool(truncated[slot])
+            buf.terminated[row], buf.truncated[row] = term, trunc
+            summary = info["episode"]
+            rollout.outcomes.append(EpisodeOutcome(
+                task_id=flight.task.id, scene=flight.task.scene, replay=flight.replay,
+                success=bool(summary["success"]), termination=summary["termination"] or "timeout",
+                steps=len(flight.actions), ret=flight.ret,
+            ))
+            final_obs = policy_obs(info["final_observation"]) if trunc and not term else None
+            segments.append((flight.traj, final_obs))
+            del self._flights[slot]
+            if self._obs[slot] is not None:  # auto-reset into the slot's next task
+                task, replay = self._slot_task[slot]
+                self._flights[slot] = _Flight(task, replay)
 
     def _bootstrap(self, buf: RolloutBuffer, segments: list[tuple[list[int], dict | None]]) -> None:
         """next_value: V of the next step inside a segment; V(the state reached) where the time

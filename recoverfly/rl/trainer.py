@@ -271,7 +271,8 @@ class StageRun:
                                  sampler_rng=np.random.default_rng(base_seed) if dist.enabled else None)
         self.torch_gen = torch.Generator().manual_seed(seed)
         factory = venv_factory or (lambda num_envs, episode_source: VectorEnv(
-            cfg, num_envs=num_envs, num_workers=cfg.run.num_workers, episode_source=episode_source))
+            cfg, num_envs=num_envs, num_workers=cfg.run.num_workers, episode_source=episode_source,
+            groups=cfg.ppo.pipeline_stages))
         self.collector = Collector(self.policy, factory, cfg.ppo.num_envs, cfg.ppo.temperature, self.torch_gen)
 
     def _check_batches(self) -> None:

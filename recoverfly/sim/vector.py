@@ -11,6 +11,13 @@ where it was by replaying the actions taken so far (the sim is deterministic, as
 uses on resume); the command it died in is then sent again. A crash is invisible in the
 results: every observation, reward and info equals those of the run without it.
 
+Pipeline stages (`groups`, RLinf's `rollout.pipeline_stage_num`): the slots split into
+contiguous groups, each served by backends of its own (the workers split over the groups; a
+group left without a worker steps in-process), so `step_async(group A)` can run in A's workers
+while the caller decodes group B's actions. Which slots step together, and in which order,
+depends only on the groups, never on the worker count or on timing: results stay
+deterministic and in-process == workers.
+
 Each slot's env comes from `env_factory()` (default: a `UavVlnEnv` over PyBullet with the given
 scene lookup, object builder and episode rules), so the same vector runs any simulator backend.
 """
@@ -235,9 +242,12 @@ class VectorEnv:
         max_restarts: int = 3,
         rules: EpisodeRules = PAPER_RULES,
         env_factory: EnvFactory | None = None,
+        groups: int = 1,
     ):
         if num_envs < 1:
             raise ValueError("num_envs must be at least 1")
+        if groups < 1:
+            raise ValueError("groups must be at least 1")
         if episode_source is None:
             raise ValueError("VectorEnv needs an episode_source(slot) -> EpisodeRecord | None")
         self.num_envs = num_envs
@@ -250,13 +260,19 @@ class VectorEnv:
             env_factory = functools.partial(UavVlnEnv, cfg, scene_lookup, object_builder, rules=rules)
         elif scene_lookup is not None or object_builder is not None or rules != PAPER_RULES:
             raise ValueError("pass scene_lookup, object_builder and rules to the env_factory, not to VectorEnv")
-        shares = [list(map(int, a)) for a in np.array_split(np.arange(num_envs), max(1, min(num_workers, num_envs)))]
-        if num_workers <= 0:
-            self._backends = [_InProcess(env_factory, list(range(num_envs)))]
-        else:
-            ctx = mp.get_context(start_method)
-            self._backends = [_Process(ctx, env_factory, s, cfg.sim.image_size) for s in shares]
+        # contiguous slot groups (pipeline stages); backends never span two groups
+        self.groups = [list(map(int, g)) for g in np.array_split(np.arange(num_envs), min(groups, num_envs))]
+        workers = [len(w) for w in np.array_split(np.arange(max(0, num_workers)), len(self.groups))]
+        ctx = mp.get_context(start_method) if num_workers > 0 else None
+        self._backends = []
+        for group, n_workers in zip(self.groups, workers):
+            if n_workers == 0:
+                self._backends.append(_InProcess(env_factory, group))
+                continue
+            for share in np.array_split(np.array(group), min(n_workers, len(group))):
+                self._backends.append(_Process(ctx, env_factory, list(map(int, share)), cfg.sim.image_size))
         self._owner = {s: b for b, be in enumerate(self._backends) for s in be.slots}
+        self._inflight: list[tuple[dict[int, dict[int, Any]], dict[int, bool]]] = []  # step_async parts, oldest first
 
     # -- the round trip with crash recovery -------------------------------------------------
     def _by_backend(self, payload: dict[int, Any]) -> dict[int, dict[int, Any]]:
@@ -305,11 +321,16 @@ class VectorEnv:
 
     def _run(self, cmd: str, payload: dict[int, Any]) -> dict[int, Any]:
         """Send `cmd` for the given slots to their backends at once and gather the results."""
+        self._check_idle(cmd)
         parts, sent = self._send_all(cmd, payload)
         results: dict[int, Any] = {}
         for b, part in parts.items():
             results.update(self._receive(b, sent[b], cmd, part))
         return results
+
+    def _check_idle(self, what: str) -> None:
+        if self._inflight:
+            raise RuntimeError(f"{what}: a step is in flight (step_wait first)")
 
     # -- API -------------------------------------------------------------------------------
     def spin(self, seconds_per_slot: float) -> None:
@@ -328,6 +349,7 @@ class VectorEnv:
 
     def reset(self) -> list[dict | None]:
         """Ask `episode_source` for every slot and reset; None for an idle slot."""
+        self._check_idle("reset")
         self.episodes = [self.episode_source(i) for i in range(self.num_envs)]
         self._actions = [[] for _ in range(self.num_envs)]
         results = self._run("reset", {i: ep for i, ep in enumerate(self.episodes) if ep is not None})
@@ -337,6 +359,7 @@ class VectorEnv:
         """Put each given slot back into its episode after the actions taken so far (the sim is
         deterministic, so re-applying them reproduces the state); the other slots idle. Returns
         the slots' current observations, as `reset` does."""
+        self._check_idle("restore")
         self.episodes = [flights[i][0] if i in flights else None for i in range(self.num_envs)]
         self._actions = [list(flights[i][1]) if i in flights else [] for i in range(self.num_envs)]
         results = self._run("replay", dict(flights))
@@ -351,6 +374,7 @@ class VectorEnv:
         depends only on the job (the sim is deterministic), never on its slot or the worker
         count. A worker that dies is restarted and its jobs sent again. `progress(n)` is called
         with the number of jobs each round finished. Running episodes are dropped."""
+        self._check_idle("trace")
         self.episodes = [None] * self.num_envs
         costs = list(costs) if costs is not None else [1.0 + len(a) for _, a in jobs]
         results: list[list[dict] | None] = [None] * len(jobs)
@@ -387,16 +411,29 @@ class VectorEnv:
         instead of waiting for the slowest one; `episode_source` is still called in slot order."""
         if len(actions) != self.num_envs:
             raise ValueError(f"expected {self.num_envs} actions, got {len(actions)}")
-        n = self.num_envs
-        out = _StepResult(n)
-        payload = {}
-        for i, a in enumerate(actions):
+        self.step_async({i: a for i, a in enumerate(actions) if self.episodes[i] is not None})
+        return self.step_wait()
+
+    def step_async(self, actions: dict[int, Any]) -> None:
+        """Send one step for the given slots (each running an episode, each with an action, none
+        on a backend whose last step is still in flight) without waiting; `step_wait` returns it."""
+        busy = {b for parts, _ in self._inflight for b in parts}
+        for i, a in actions.items():
             if self.episodes[i] is None:
-                continue
+                raise ValueError(f"slot {i} runs no episode but got an action")
             if a is None:
                 raise ValueError(f"slot {i} runs an episode but got no action")
-            payload[i] = a
-        parts, sent = self._send_all("step", payload)
+            if self._owner[i] in busy:
+                raise ValueError(f"slot {i}'s backend has a step in flight: step_wait for it first")
+        self._inflight.append(self._send_all("step", dict(actions)))
+
+    def step_wait(self):
+        """The oldest `step_async`'s results: (obs, rewards, terminated, truncated, infos), each
+        of length num_envs, filled for that step's slots only (finished slots auto-reset)."""
+        if not self._inflight:
+            raise RuntimeError("step_wait without a step in flight")
+        parts, sent = self._inflight.pop(0)
+        out = _StepResult(self.num_envs)
         resets: dict[int, tuple[dict[int, EpisodeRecord], bool]] = {}
         for b, part in parts.items():
             pending = self._finish(self._receive(b, sent[b], "step", part), part, out)

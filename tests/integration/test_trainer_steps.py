@@ -122,8 +122,8 @@ def test_time_limit_as_truncation_bootstraps_from_the_final_observation(tiny_run
     finals = {}
 
     class Recording(VectorEnv):
-        def step(self, actions):
-            out = super().step(actions)
+        def step_wait(self):
+            out = super().step_wait()
             for i, info in enumerate(out[4]):
                 if info.get("episode") and out[3][i]:
                     finals[info["episode"]["id"]] = policy_obs(info["final_observation"])

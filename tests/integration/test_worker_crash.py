@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 
 from recoverfly.config import load_config
@@ -16,30 +17,31 @@ from test_trainer import log_lines, strip_timing, _weights
 
 
 class KillingVectorEnv(VectorEnv):
-    """A VectorEnv whose first worker is killed (kill -9) before the given step calls."""
+    """A VectorEnv whose first worker is killed (kill -9) before the given step sends."""
 
     def __init__(self, *args, kill_at=(), **kwargs):
         super().__init__(*args, **kwargs)
         self.kill_at, self.calls = set(kill_at), 0
 
-    def step(self, actions):
+    def step_async(self, actions):
         self.calls += 1
         if self.calls in self.kill_at:
             self._backends[0].proc.kill()
             self._backends[0].proc.join()
-        return super().step(actions)
+        return super().step_async(actions)
 
 
-def test_a_worker_killed_mid_rollout_leaves_weights_and_logs_unchanged(tiny_run, tmp_path):
+@pytest.mark.parametrize("stages, workers", [(1, 1), (2, 2)])
+def test_a_worker_killed_mid_rollout_leaves_weights_and_logs_unchanged(tiny_run, tmp_path, stages, workers):
     overrides, _ = tiny_run
-    cfg = load_config("tiny", [*overrides, "ppo.policy_lr=0.01", "run.num_workers=1"])
-    plain = train_stage(load_config("tiny", [*overrides, "ppo.policy_lr=0.01"]), 1, out=tmp_path / "plain",
-                        progress=False)
+    run = [*overrides, "ppo.policy_lr=0.01", f"ppo.pipeline_stages={stages}"]
+    cfg = load_config("tiny", [*run, f"run.num_workers={workers}"])
+    plain = train_stage(load_config("tiny", run), 1, out=tmp_path / "plain", progress=False)
     venvs = []
 
     def factory(num_envs, episode_source):
-        venvs.append(KillingVectorEnv(cfg, num_envs=num_envs, num_workers=1, episode_source=episode_source,
-                                      kill_at=(3, 11)))
+        venvs.append(KillingVectorEnv(cfg, num_envs=num_envs, num_workers=workers, episode_source=episode_source,
+                                      groups=stages, kill_at=(3, 11)))
         return venvs[-1]
 
     killed = train_stage(cfg, 1, out=tmp_path / "killed", progress=False, venv_factory=factory)
