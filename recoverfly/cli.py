@@ -261,6 +261,11 @@ def evaluate_cmd(
         check_format(record_format)  # before a long evaluation, not after it
         agent = make_agent(cfg, policy)
     result = evaluate(cfg, policy=policy, out=out, progress=not as_json, agent=agent)
+    if result.played:
+        p = result.played
+        typer.echo(f"played {p['episodes']} episodes, {p['env_steps']} env steps in {p['seconds']:.1f} s: "
+                   f"{p['env_steps'] / max(p['seconds'], 1e-9):.0f} env steps/s ({cfg.eval.num_envs} env slots, "
+                   f"{cfg.run.num_workers} workers, {cfg.eval.pipeline_stages} pipeline stage(s))", err=True)
     if record:
         from recoverfly.eval.record import record_episodes
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -28,6 +29,7 @@ class EvalResult:
     metrics: dict
     out_dir: Path
     name: str  # the evaluated policy's name (a baseline's, or its checkpoint directory's)
+    played: dict | None = None  # {"episodes", "env_steps", "seconds"} of the episodes this call played
 
 
 def eval_splits(cfg: RecoverflyConfig) -> list[str]:
@@ -171,6 +173,7 @@ def _evaluate_into(cfg: RecoverflyConfig, policy: str | None, out_dir: Path, age
     todo = [job for job in jobs if (job[0].id, job[1]) not in have]
 
     metrics_path = out_dir / "metrics.json"
+    played = None
     if todo:
         with output_errors(episodes_path), episodes_path.open("a") as fh, Bars(progress) as bars:
             bar = bars.add(f"evaluate {out_dir.name}", len(jobs), len(have))  # the directory the results land in
@@ -180,11 +183,14 @@ def _evaluate_into(cfg: RecoverflyConfig, policy: str | None, out_dir: Path, age
                 done.append(line)
                 bars.advance(bar)
 
+            start, before = time.perf_counter(), len(done)
             run_jobs(cfg, agent, todo, on_result)
+            played = {"episodes": len(done) - before, "env_steps": sum(d["steps"] for d in done[before:]),
+                      "seconds": time.perf_counter() - start}
 
     # The requested splits, seeds and episodes only, even where the directory holds more;
     # metrics.json is rewritten only when it differs (an up-to-date evaluation writes nothing).
     metrics = aggregate(done, seeds)
     if not metrics_path.is_file() or metrics_path.read_bytes() != metrics_bytes(metrics):
         write_metrics(metrics_path, metrics)
-    return EvalResult(metrics, out_dir, agent.name)
+    return EvalResult(metrics, out_dir, agent.name, played)
