@@ -184,7 +184,10 @@ def _evaluate_into(cfg: RecoverflyConfig, policy: str | None, out_dir: Path, age
                 bars.advance(bar)
 
             start, before = time.perf_counter(), len(done)
-            run_jobs(cfg, agent, todo, on_result)
+            # longest reference first: the last episodes to start are the short ones, so the env
+            # slots run out of work together instead of a few long episodes stepping alone
+            # (which episode runs in which slot never changes its result)
+            run_jobs(cfg, agent, sorted(todo, key=lambda job: -job[0].reference_length), on_result)
             played = {"episodes": len(done) - before, "env_steps": sum(d["steps"] for d in done[before:]),
                       "seconds": time.perf_counter() - start}
 

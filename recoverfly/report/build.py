@@ -28,7 +28,7 @@ from rich.text import Text
 from recoverfly.config.data import DataConfig
 from recoverfly.errors import DataError, MissingPrerequisite, UserError
 from recoverfly.io import make_output_dir, write_text
-from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, TEST_SPLIT_NAMES, read_episode_results, read_jsonl, read_metrics
+from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, TEST_SPLIT_NAMES, read_episode_results, read_jsonl
 from recoverfly.eval.transitions import transitions_by_split
 from recoverfly.report import claims, figures
 from recoverfly.rl import log_keys

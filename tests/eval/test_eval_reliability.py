@@ -27,13 +27,14 @@ def _line(ep_id, seed, split="test-seen", ne=None):
 @pytest.fixture
 def harness(tmp_path, monkeypatch):
     """evaluate() over fake 4-episode splits whose jobs finish in a shuffled order."""
-    splits = {s: [SimpleNamespace(id=f"{s}-e{i}") for i in range(4)]
+    splits = {s: [SimpleNamespace(id=f"{s}-e{i}", reference_length=40.0 + (7 * i) % 5) for i in range(4)]
               for s in ("test-seen", "test-unseen-map", "test-unseen-object")}
     monkeypatch.setattr(ev, "load_dataset", lambda cfg: SimpleNamespace(split=lambda n: splits[n]))
-    played, order = [], {"seed": 0}
+    played, order = [], {"seed": 0, "given": []}
 
     def run_jobs(cfg, agent, jobs, on_result):
         jobs = list(jobs)
+        order["given"].append([(ep.reference_length, ep.id, seed) for ep, seed in jobs])
         random.Random(order["seed"]).shuffle(jobs)  # workers finish episodes in any order
         for ep, seed in jobs:
             played.append((ep.id, seed))
@@ -88,3 +89,14 @@ def test_aggregate_does_not_depend_on_the_order_of_the_results():
         shuffled = rows[:]
         random.Random(k).shuffle(shuffled)
         assert aggregate(shuffled, [1]) == want
+
+
+def test_the_longest_episodes_start_first(harness):
+    """So the env slots run out of work together (the order never changes a result)."""
+    tmp_path, _, order = harness
+    evaluate(["eval.split=all", "eval.seeds=[1,2]", "eval.max_episodes=4"], tmp_path / "eval")
+    (given,) = order["given"]
+    built = [(40.0 + (7 * i) % 5, f"{split}-e{i}", seed)  # the order evaluate builds its jobs in
+             for split in ("test-seen", "test-unseen-map", "test-unseen-object") for seed in (1, 2) for i in range(4)]
+    assert given == sorted(built, key=lambda job: -job[0])  # longest first, ties in the built order
+    assert given != built
