@@ -298,8 +298,10 @@ def pipeline_cmd(
 
     cfg = _load(config, set_, {"run.dir": str(out) if out else None, "eval.seeds": _seeds(seeds),
                                "run.train_seeds": _train_seeds(train_seeds)})
+    t0 = time.perf_counter()
     report = run_pipeline(cfg)
     typer.echo(f"report: {report}")
+    typer.echo(f"wall time: {time.perf_counter() - t0:.0f} s")  # the study cost the README quotes
 
 
 @app.command("study")
@@ -315,8 +317,10 @@ def study_cmd(
     from recoverfly.pipeline import run_study
 
     cfg = _load(config, set_, {"eval.seeds": _seeds(seeds), "run.train_seeds": _train_seeds(train_seeds)})
+    t0 = time.perf_counter()
     path = run_study(cfg, study)
     typer.echo(f"study written: {path}")
+    typer.echo(f"wall time: {time.perf_counter() - t0:.0f} s")
 
 
 @app.command("report")
