@@ -9,6 +9,7 @@ from __future__ import annotations
 import difflib
 import hashlib
 import json
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -107,17 +108,21 @@ class RecoverflyConfig(Section):
         write_text(path, self.to_yaml(), if_changed=True)  # a re-run that changes nothing touches nothing
         return path
 
-    def section_hash(self, *sections: str) -> str:
+    def section_hash(self, *sections: str, without: Mapping[str, Sequence[str]] | None = None) -> str:
         """Stable hash of some sections: the key that decides whether an output is stale.
 
         Where things live and how they run (run.dir, data.dir, threads, workers, device) are
         left out: only `run.seed` counts from `run`. Workers never change results; the thread
         count and the device change floating-point rounding, so results made with another
-        are valid but not bit-identical (README, "Determinism and resuming").
+        are valid but not bit-identical (README, "Determinism and resuming"). `without`: keys
+        of a section that the output does not depend on (a section -> its left-out keys).
         """
         raw = self.to_dict()
         raw["run"] = {"seed": raw["run"]["seed"]}
         raw["data"].pop("dir", None)
+        for name, keys in (without or {}).items():
+            for key in keys:
+                raw[name].pop(key)
         payload = {name: raw[name] for name in sections}
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 

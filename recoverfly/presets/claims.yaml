@@ -1,6 +1,7 @@
 # `default` with what deciding the paper's claims needs (issue 13): 3 training seeds per RL
 # variant and test splits at 20% of the paper's (284 / 192 / 126 episodes, the paper's easy
-# shares); the training split has default's counts and per-episode seeds, so it is default's.
+# shares); the training split has default's counts and per-episode seeds, so it is default's,
+# and the initial policy and RL stages are default's too (their hashes leave the test sizes out).
 # Not yet run: the published results are `default`'s (README, "Measured results").
 base: default
 run:

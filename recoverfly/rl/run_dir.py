@@ -48,12 +48,18 @@ def stage_dirs(cfg: RecoverflyConfig, stage: int, init: Path | None, out: Path |
     return Path(init) if init else default_init, Path(out) if out else cfg.run_dir / stage_name(stage)
 
 
+# Training reads the train split alone, whose episodes do not depend on the test splits'
+# sizes (each split has its own per-episode seeds): runs that differ only in them (`claims`
+# and `default`) share their initial policy and RL stages.
+TEST_SIZE_KEYS = {"data": ("test_seen", "test_unseen_map", "test_unseen_object")}
+
+
 def pretrain_hash(cfg: RecoverflyConfig) -> str:
-    return cfg.section_hash(*PRETRAIN_SECTIONS)
+    return cfg.section_hash(*PRETRAIN_SECTIONS, without=TEST_SIZE_KEYS)
 
 
 def stage_hash(cfg: RecoverflyConfig) -> str:
-    return cfg.section_hash(*STAGE_SECTIONS)
+    return cfg.section_hash(*STAGE_SECTIONS, without=TEST_SIZE_KEYS)
 
 
 def is_complete(out: Path, meta: dict) -> bool:

@@ -317,3 +317,20 @@ def test_non_utf8_bytes_are_one_line(built, tmp_path, name):
     (copy / name).write_bytes(data[:40] + b"\xff\xfe" + data[42:])
     with pytest.raises(DataError, match=f"{name}.*(not UTF-8|not a valid manifest)"):
         load_dataset(_cfg(copy))
+
+
+def test_test_split_sizes_leave_train_and_val_and_the_training_hashes_alone(built, tmp_path):
+    """Training reads only train (and picks settings on val): runs that differ only in the test
+    splits' sizes (`claims` vs `default`) share their initial policy and RL stages."""
+    from recoverfly.rl.run_dir import pretrain_hash, stage_hash
+
+    cfg, root = built
+    bigger = _cfg(tmp_path / "big", **{"data.test_seen": cfg.data.test_seen * 2, "data.test_unseen_object": 7})
+    other = prepare_data(bigger, progress=False)
+    for name in ("train.jsonl", "val.jsonl"):
+        assert (root / "a" / name).read_bytes() == (other / name).read_bytes(), name
+    assert (root / "a" / "test-seen.jsonl").read_bytes() != (other / "test-seen.jsonl").read_bytes()
+    assert pretrain_hash(bigger) == pretrain_hash(cfg) and stage_hash(bigger) == stage_hash(cfg)
+    assert bigger.section_hash("data") != cfg.section_hash("data")  # evaluations still tell them apart
+    moved = _cfg(tmp_path / "moved", **{"data.route_min_m": cfg.data.route_min_m + 1})
+    assert pretrain_hash(moved) != pretrain_hash(cfg) and stage_hash(moved) != stage_hash(cfg)
