@@ -13,14 +13,20 @@ def test_presets_load_and_inherit():
     paper = load_config("paper")
     assert tiny.preset == "tiny" and tiny.data.scale == 0.01
     # tiny inherits default's values it does not override
-    assert tiny.eval.seeds == (1,) and tiny.ppo.policy_lr == default.ppo.policy_lr
+    assert tiny.eval.seeds == (1,) and tiny.ppo.value_lr == default.ppo.value_lr and tiny.bc.augment
     assert paper.policy.lora.r == 64 and paper.policy.lora.alpha == 128 and paper.policy.lora.dropout == 0.05
     assert paper.ppo.global_batch == 320 and paper.ppo.micro_batch == 8 and paper.kl.beta == 0.03
     assert paper.ppo.lr_schedule_unit == "optimizer_step" and paper.replay.scope == "scene"
-    # the published results' semantics: every 32 transitions one optimizer step, schedule per epoch
-    assert (default.ppo.rollout_batch, default.ppo.global_batch, default.ppo.micro_batch) == (128, 32, 32)
-    assert default.ppo.lr_schedule_unit == tiny.ppo.lr_schedule_unit == "epoch"
-    assert default.replay.scope == tiny.replay.scope == "pool"
+    # default: the settings chosen on val (RLinf's semantics); tiny and quickstart keep the old
+    # semantics of their published results (every 32 / 16 transitions a step, schedule per epoch)
+    assert (default.ppo.rollout, default.ppo.rollout_batch, default.ppo.global_batch) == ("steps", 640, 32)
+    assert default.ppo.lr_schedule_unit == "optimizer_step" and default.replay.scope == "scene"
+    assert (default.eval.far_stop, default.eval.away_rule) == ("continue", "traveluav")
+    assert default.run.train_seeds == [0, 1, 2] and default.eval.seeds == (1,)
+    quick = load_config("quickstart")
+    for old in (tiny, quick):
+        assert old.ppo.lr_schedule_unit == "epoch" and old.replay.scope == "pool" and old.ppo.rollout == "episodes"
+        assert (old.eval.far_stop, old.eval.away_rule) == ("end", "paper") and old.run.train_seeds is None
     assert paper.ppo.gamma == 0.995 and paper.ppo.lam == 0.97 and paper.replay.eta == 0.2
 
 

@@ -1,50 +1,54 @@
-# CPU laptop preset: the whole study pipeline in about 1 to 2 hours on 2 cores.
+# CPU laptop preset: the whole study pipeline in a few hours on 2 cores. RL settings chosen on
+# `val` (issue 17: `recoverfly study --study val_sweep` and `val_select`; the test splits were
+# not used); evaluation as TravelUAV's closed-loop code plays it (the code default).
 sim:
   image_size: 64
 data:
   # 10% of the paper's training split (791 episodes; behaviour cloning is data-bound: 5% gave
-  # 19% Seen SR, 10% gives ~40%), 5% of its test splits (71 / 48 / 32 episodes per seed)
+  # 19% Seen SR, 10% gives ~40%), 20% of its test splits (284 / 192 / 126 episodes, the paper's
+  # easy shares): enough tasks to see a 5 pp difference (issue 13)
   scale: 0.1
-  test_seen: 709
-  test_unseen_map: 479
-  test_unseen_object: 315
+  test_seen: 2840
+  test_unseen_map: 1920
+  test_unseen_object: 1260
+run:
+  train_seeds: [0, 1, 2]  # every RL variant trained once per seed from the one initial policy
 eval:
-  seeds: [1, 42, 12345]
+  # One evaluation seed: a seed only jitters the start by 0.5 m, so its episodes are nearly
+  # copies of the same task (the intervals resample tasks); four times the tasks buy what three
+  # seeds cannot.
+  seeds: [1]
   num_envs: 16
-  # The paper's episode rules, with which the published results were measured (the code
-  # default and `paper` play TravelUAV's: a far stop goes on, 10 distances never closer = collision).
-  far_stop: end
-  away_rule: paper
 bc:
   epochs: 8
   augment: true        # corrective states (the TravelUAV-DA analogue): +14 pp seen SR in our runs
 ppo:
-  adapter: fresh       # the published runs: a fresh adapter over the merged start policy
+  adapter: fresh       # a fresh adapter over the merged start policy (BC trains the full model)
   # The paper's budget: fresh tasks capped at 25% of the training set over both stages (~30%
-  # with replays); it ends each stage after about 7 epochs, before rollout_epochs.
+  # with replays); it ends each stage before rollout_epochs.
   fresh_fraction: 0.25
   rollout_epochs: 8
-  rollout: episodes    # whole episodes per epoch (the published results); 8 steps per slot would finish few
-  # The published results' batch semantics, in RLinf's keys: every 32 transitions take their own
-  # optimizer step and the LR schedule steps once per rollout epoch (the code default and `paper`:
-  # global_batch transitions per optimizer step, schedule per optimizer step). Chosen on the test
-  # splits; a later session re-chooses them on `val` with the new semantics.
-  rollout_batch: 128   # 16 envs play >= 16 complete episodes per epoch: ~600 transitions
+  # RLinf's semantics (the paper ran on it): 640 transitions per rollout epoch (40 steps per env
+  # slot, episodes cut and continued), one AdamW step per 32 of them, 4 passes, the LR schedule
+  # per optimizer step with 10 warm-up steps, the reference once per rollout epoch. Chosen on
+  # val: global batch 32 of 32 / 128 / 320, policy lr 1e-3 of 5e-4 / 1e-3 / 2e-3, rollout 640 of
+  # 640 / 1280 (val_sweep, one training seed), 4 passes over 1 (val_select, two seeds: 38.8 vs
+  # 30.0 val SR); a critic warm-up epoch was not resolved from none (40.0 vs 38.8) and is off.
+  rollout: steps
+  rollout_batch: 640
   global_batch: 32
   micro_batch: 32
-  lr_schedule_unit: epoch
+  lr_schedule_unit: optimizer_step
+  warmup_steps: 10
   update_epochs: 4
-  reference_pass: micro_batch  # the published results: the reference recomputed per micro-batch (the code default
-                               # and `paper`: once per rollout epoch, 1/passes of the reference's cost)
+  reference_pass: rollout
   num_envs: 16
-  pipeline_stages: 1  # the published results: all slots in lockstep (code default and `paper`: 2 groups
-                      # in alternation, one stepping in its workers while the policy samples the other)
-  policy_lr: 2.0e-3    # chosen among 3e-4 / 1e-3 / 2e-3 (see README): smaller moves too little in 8 updates
+  pipeline_stages: 1  # lockstep: on 2 cores two stages buy nothing (README, issue 12)
+  policy_lr: 1.0e-3
   value_lr: 1.0e-3
-  warmup_steps: 2
 replay:
   seed_episodes: 48
-  scope: pool          # the published results: a replay slot draws from the whole active pool
+  scope: scene         # the paper: "replay is conditioned on the sampled scene"
 curriculum:
   quota: 5
   rare_threshold: 5

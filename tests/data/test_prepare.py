@@ -47,10 +47,10 @@ def test_small_scales_keep_every_scene_and_the_shape(scale):
         assert sum(split_counts(cfg.data)[split].values()) == max(1, round(total * scale))
 
 
-def test_default_preset_trains_on_10_percent_and_tests_on_5_percent():
+def test_default_preset_trains_on_10_percent_and_tests_on_20_percent():
     counts = split_counts(load_config("default").data)
     assert {split: sum(c.values()) for split, c in counts.items()} == {
-        "train": 791, "test-seen": 71, "test-unseen-map": 48, "test-unseen-object": 32, "val": 40}
+        "train": 791, "test-seen": 284, "test-unseen-map": 192, "test-unseen-object": 126, "val": 40}
 
 
 @pytest.mark.parametrize("preset, scale, train, val", [("paper", 1.0, 7922, 396), ("paper", 0.1, 791, 40),
@@ -136,10 +136,10 @@ def test_rerun_is_a_noop_and_force_rebuilds(built, monkeypatch):
 
 
 def test_easy_hard_split_is_about_55_percent():
-    cfg = load_config("default")  # 709 test-seen episodes at scale 0.1
+    cfg = load_config("default")  # 2840 test-seen episodes at scale 0.1
     recs = generate_split(cfg, "test-seen")
     easy = sum(r.difficulty == "easy" for r in recs)
-    assert len(recs) == 71
+    assert len(recs) == 284
     assert abs(easy / len(recs) - 783 / 1418) < 0.03
     for r in recs:
         assert (r.reference_length <= cfg.data.easy_threshold_m) == (r.difficulty == "easy")

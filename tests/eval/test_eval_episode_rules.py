@@ -53,12 +53,13 @@ def test_paper_rules_end_the_episode_at_the_far_stop():
 
 def test_presets_and_protocol_hash():
     tiny, default, paper = (load_config(n) for n in ("tiny", "default", "paper"))
-    assert (default.eval.far_stop, default.eval.away_rule) == ("end", "paper")  # the published results
-    assert (tiny.eval.far_stop, tiny.eval.away_rule) == ("end", "paper")
+    assert (default.eval.far_stop, default.eval.away_rule) == ("continue", "traveluav")
+    assert (tiny.eval.far_stop, tiny.eval.away_rule) == ("end", "paper")  # its published results
     assert (paper.eval.far_stop, paper.eval.away_rule) == ("continue", "traveluav")
     assert (BASE.eval.far_stop, BASE.eval.away_rule) == ("continue", "traveluav")
     hashes = {protocol_hash(default.with_overrides({"eval.far_stop": f, "eval.away_rule": a, "eval.osr_mode": o}))
               for f in ("end", "continue") for a in ("paper", "traveluav") for o in ("achieved", "commanded")}
     assert len(hashes) == 8  # every rule changes what an evaluation directory holds
     # the paper's rules leave the hash as it was before they were options (published evaluations stay valid)
-    assert protocol_hash(default) == protocol_hash(tiny) == "425e1a571c41fe58"  # measured before this change
+    assert protocol_hash(tiny) == "425e1a571c41fe58"  # measured before this change
+    assert protocol_hash(default.with_overrides({"eval.far_stop": "end", "eval.away_rule": "paper"})) == protocol_hash(tiny)

@@ -17,6 +17,7 @@ TINY = {
     "policy.backbone.hidden_size": 32, "policy.backbone.num_layers": 1, "policy.backbone.num_heads": 2,
     "policy.backbone.intermediate_size": 64, "policy.vision.channels": 8, "policy.vision.tokens_per_view": 2,
     "policy.value_hidden": 16, "policy.lora.r": 4, "policy.lora.alpha": 8, "sim.image_size": 32,
+    "ppo.rollout": "episodes",  # buffers of any size (the update does not depend on the rollout unit)
 }
 PROMPTS = ["Fly forward-right and find the target. The target is a large red bus.",
            "Fly to your left rear and find the target.",

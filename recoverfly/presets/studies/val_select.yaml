@@ -5,8 +5,8 @@
 # critic explained at most 0.27 of the returns in round 1), token-level PPO alone (the paper's
 # ID 1), and the full method over both stages. Run with the evaluation on val and TravelUAV's
 # episode rules:
-#   recoverfly study --study val_select -c default --train-seeds 0,1 --set eval.split=val \
-#     --set eval.far_stop=continue --set eval.away_rule=traveluav
+#   recoverfly study --study val_select -c default --train-seeds 0,1 --seeds 1,42,12345 \
+#     --set eval.split=val
 study: val_select
 kind: sweep
 set:                       # the new semantics, as val_sweep's, at its leading global batch

@@ -8,8 +8,8 @@
 # stage 1 (the full method's empirical stage: replay, KL) from default's initial policy, once;
 # the chosen setting then serves both stages. Run with the evaluation on val and TravelUAV's
 # episode rules:
-#   recoverfly study --study val_sweep -c default --set eval.split=val \
-#     --set eval.far_stop=continue --set eval.away_rule=traveluav
+#   recoverfly study --study val_sweep -c default --train-seeds 0 --seeds 1,42,12345 \
+#     --set eval.split=val --set eval.far_stop=continue --set eval.away_rule=traveluav
 study: val_sweep
 kind: sweep
 set:                       # what every setting shares: the new semantics (the code defaults)
