@@ -18,7 +18,7 @@ class StubAgent:
 @pytest.fixture
 def harness(tmp_path, monkeypatch):
     """evaluate() over a 2-episode fake split whose jobs are counted instead of simulated."""
-    episodes = [SimpleNamespace(id=f"e{i}") for i in range(2)]
+    episodes = [SimpleNamespace(id=f"e{i}", reference_length=40.0) for i in range(2)]
     monkeypatch.setattr(ev, "load_dataset", lambda cfg: SimpleNamespace(split=lambda n: episodes))
     played = []
 
