@@ -8,8 +8,9 @@ sim:
 events:
   max_steps: 100       # the routes below take the expert at most ~45 steps
 data:
-  # default's training split (791 episodes, the long tail); test splits of 60 / 20 / 20 episodes
-  test_seen: 600
+  # default's training split (791 episodes, the long tail); test splits of 100 / 20 / 20 episodes
+  # (test-seen carries the check: 100 tasks narrow its intervals)
+  test_seen: 1000
   test_unseen_map: 200
   test_unseen_object: 200
   # Shorter routes than the paper's (40-200 m, easy <= 120 m; the paper: easy <= 250 m) in
@@ -25,7 +26,8 @@ policy:
   backbone: {hidden_size: 64, intermediate_size: 128}  # half default's width: half the BC step
 bc:
   epochs: 8
-  max_episodes: 250    # ~7k demonstration states (with default's recovery augmentation)
+  max_episodes: 400    # ~11k demonstration states (with default's recovery augmentation); 250 gave
+                       # an init of 11.7-18.3% SR on test-seen depending on the machine, too close to random
 ppo:
   rollout_epochs: 2    # per stage: real PPO updates, few of them
   num_envs: 8
