@@ -8,6 +8,7 @@ on it.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from recoverfly.report.runs import TRAIN_SEEDS_FILE
 
 STUDIES_DIR = PRESETS_DIR / "studies"
 BASELINES = ("expert", "random", "fixed")
+VARIANT_FILE = "variant.json"  # a study variant's experiment key (`variant_key`)
 
 
 def evaluate_fresh(cfg: RecoverflyConfig, policy: str, out: Path) -> dict:
@@ -124,10 +126,12 @@ def _run_study(cfg: RecoverflyConfig, study: str, spec: dict, study_dir: Path) -
         # A study's `set` holds what all its variants share (the sweep's training semantics)
         vcfg = cfg.with_overrides({**spec.get("set", {}), **variant["set"], "run.dir": str(vdir),
                                    "data.dir": str(cfg.data_dir)})
+        share_experiment(vcfg, vdir)
         train_and_evaluate(vcfg, vdir, init)
     # Last, so that a pipeline running alongside has usually evaluated the same policy by then.
     init_eval = study_dir / "init" / "eval" / "init"
-    _start_from(cfg.run_dir / "eval" / "init", init_eval)
+    for done in [cfg.run_dir / "eval" / "init", *sorted(study_dir.parent.glob("*/init/eval/init"))]:
+        _start_from(done, init_eval)
     evaluate_fresh(cfg, str(init), init_eval)
     kind = spec.get("kind", study)  # a study's layout: its own name, or `kind` (val_sweep is a sweep)
     write_json(study_dir / "study.json", {"study": study, "kind": kind, "train_seeds": cfg.run.training_seeds,
@@ -136,6 +140,39 @@ def _run_study(cfg: RecoverflyConfig, study: str, spec: dict, study_dir: Path) -
                                                        for v in spec["variants"]]})
     build_report(cfg, kind, [study_dir], study_dir / "report")
     return study_dir
+
+
+def variant_key(cfg: RecoverflyConfig) -> str:
+    """What a study variant's results depend on: every setting but where and how it runs
+    (`section_hash`), and its training seeds. Equal keys are the same experiment."""
+    sections = sorted(name for name, value in cfg.to_dict().items() if isinstance(value, dict))
+    return f"{cfg.section_hash(*sections)}-seeds-{'.'.join(map(str, cfg.run.training_seeds))}"
+
+
+def _key_of(vdir: Path) -> str | None:
+    path = vdir / VARIANT_FILE
+    return json.loads(path.read_text()).get("key") if path.is_file() else None
+
+
+def share_experiment(cfg: RecoverflyConfig, vdir: Path) -> None:
+    """Run each experiment once per run directory: a variant that another study already holds
+    (the ablations' ID 1 is the ppo study's token-level PPO; their ID 4 is the sampling study's
+    curriculum) becomes a link to that variant's directory, which `train_and_evaluate` then
+    finds up to date, or resumes. A link whose experiment changed is replaced (the study made it)."""
+    key = variant_key(cfg)
+    if vdir.is_symlink():
+        if _key_of(vdir) == key:
+            return
+        vdir.unlink()
+    if not vdir.exists():
+        studies = vdir.parent.parent
+        same = [d for d in sorted(studies.glob(f"*/*")) if d != vdir and not d.is_symlink() and _key_of(d) == key]
+        if same:
+            vdir.symlink_to(os.path.relpath(same[0], vdir.parent), target_is_directory=True)
+            return
+    make_output_dir(vdir)
+    if _key_of(vdir) != key:
+        write_json(vdir / VARIANT_FILE, {"key": key})
 
 
 def _start_from(done: Path, out: Path) -> None:
