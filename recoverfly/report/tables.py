@@ -170,19 +170,24 @@ def split_ref(entries: Sequence[Entry], split: str, seeds: Sequence[int | str] |
 
 
 def _coverage(block: Mapping[str, Any], ref: SplitRef) -> tuple[list[str], str | None]:
-    """The seeds to leave out of the mean (evaluated on only part of the split) and a note
-    naming missing and incomplete seeds, so neither is ever averaged silently."""
+    """The seeds to leave out of the mean (evaluated on only part of the split, or not among
+    the table's seeds, which its notes name) and a note naming missing, incomplete and extra
+    seeds, so none is ever averaged or dropped silently."""
     per_seed = block.get("per_seed", {})
     present = [s for s, v in per_seed.items() if _n(v) > 0]
     lacking = [s for s in ref.seeds if s not in present]
-    partial = [s for s in present if _n(per_seed[s]) < ref.episodes]
+    extra = [s for s in present if s not in ref.seeds]
+    partial = [s for s in present if s in ref.seeds and _n(per_seed[s]) < ref.episodes]
     notes = []
     if lacking:
-        notes.append(f"{len(present)} of {len(ref.seeds)} seeds (missing seed {', '.join(lacking)})")
+        shown = len(present) - len(extra)
+        notes.append(f"{shown} of {len(ref.seeds)} seeds (missing seed {', '.join(lacking)})")
     if partial:
         counts = ", ".join(f"{s} ({_n(per_seed[s])} of {ref.episodes} episodes)" for s in partial)
         notes.append(f"incomplete seed {counts} left out of the mean")
-    return partial, "; ".join(notes) or None
+    if extra:
+        notes.append(f"also evaluated on seed {', '.join(extra)}, not among the table's seeds: left out")
+    return partial + extra, "; ".join(notes) or None
 
 
 def _reaveraged(block: Mapping[str, Any], drop: Sequence[str]) -> dict[str, Any]:

@@ -208,6 +208,17 @@ def test_incomplete_seeds_in_sr_tables(helpers):
     assert p.rows[0].cells[2].value == 45.0 and "ID 1 — incomplete seed 12345" in " ".join(p.notes)
 
 
+def test_seeds_outside_the_tables_seeds_are_left_out_and_named(helpers):
+    """The note names the seeds a table is about (the config's); a policy also evaluated on
+    other seeds (a val sweep's three) is averaged over the named ones only."""
+    m = per_seed_metrics(helpers, {"1": 60.0, "42": 0.0, "12345": 30.0}, {"1": 71, "42": 71, "12345": 71}, 30.0)
+    t = main_table("seen", [Entry("A", {"seen": m})], seeds=["1"])
+    a = t.rows[0].cells[col(t, "full.SR")]
+    assert a.value == 60.0                            # seed 1 alone, not the block's 30.0
+    assert "A — also evaluated on seed 42, 12345, not among the table's seeds: left out" in t.all_notes()
+    assert not any("missing" in n for n in t.all_notes())
+
+
 # -- Table 4 headers from the preset's real component keys ----------------------------------------
 PAPER = Path("/work/shared/reference/recoverfly-paper.tex")
 PAPER_T4_COMPONENTS = ["Failure Replay", "KL Regularization", "Two-Stage Curriculum"]
