@@ -24,9 +24,12 @@ def test_presets_load_and_inherit():
     assert (default.eval.far_stop, default.eval.away_rule) == ("continue", "traveluav")
     assert default.run.train_seeds == [0, 1, 2] and default.eval.seeds == (1,)
     quick = load_config("quickstart")
-    for old in (tiny, quick):
+    earlier = load_config("earlier_semantics")
+    assert earlier.data == default.data and earlier.run == default.run  # the semantics alone
+    for old in (tiny, quick, earlier):
         assert old.ppo.lr_schedule_unit == "epoch" and old.replay.scope == "pool" and old.ppo.rollout == "episodes"
-        assert (old.eval.far_stop, old.eval.away_rule) == ("end", "paper") and old.run.train_seeds is None
+        assert (old.eval.far_stop, old.eval.away_rule) == ("end", "paper")
+    assert tiny.run.train_seeds is None and quick.run.train_seeds is None
     assert paper.ppo.gamma == 0.995 and paper.ppo.lam == 0.97 and paper.replay.eta == 0.2
 
 

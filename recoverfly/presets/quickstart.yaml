@@ -2,7 +2,7 @@
 # evaluation, report) as a small-scale run of a few minutes on 2 cores, whose initial and final
 # policies succeed clearly more often than random on test-seen (`.ci/quickstart_check` checks
 # it). Not the paper's scale, nor `default`'s: for those, run `default` or `paper`.
-base: default
+base: earlier_semantics  # default's settings before the val selection
 sim:
   image_size: 32       # rendering is most of the time: 32 px costs a third of 64 px per step
 events:
@@ -20,8 +20,6 @@ data:
   easy_threshold_m: 120.0
 eval:
   seeds: [1]           # one evaluation seed (a seed only jitters the start)
-  far_stop: end        # the paper's episode rules (default's published ones)
-  away_rule: paper
 policy:
   backbone: {hidden_size: 64, intermediate_size: 128}  # half default's width: half the BC step
 bc:
@@ -31,22 +29,8 @@ bc:
 ppo:
   rollout_epochs: 2    # per stage: real PPO updates, few of them
   num_envs: 8
-  rollout: episodes
-  rollout_batch: 128
-  global_batch: 32
-  micro_batch: 32
-  update_epochs: 4
-  # default's published settings (the old semantics), kept here while default moves to the
-  # settings chosen on val: this preset's results do not change with default's
-  lr_schedule_unit: epoch
-  reference_pass: micro_batch
-  pipeline_stages: 1
-  policy_lr: 2.0e-3
-  warmup_steps: 2
-  critic_warmup_epochs: 0
 replay:
   seed_episodes: 8
-  scope: pool
 run:
   train_seeds: null    # one training seed (run.seed)
   num_workers: 2       # env workers: on 2 cores the renders of two envs run side by side
