@@ -139,21 +139,15 @@ def run_jobs(
             for slot, obs in enumerate(observations):
                 if obs is not None:
                     watch(current[slot], obs, paths[slot], False)
-        # group after group (`eval.pipeline_stages`): a group's step runs in its workers while
-        # the agent acts for the next one; with one group, the lockstep loop
-        inflight: dict[int, tuple] = {}
-        while True:
-            for g, members in enumerate(venv.groups):
-                if g in inflight:
-                    take(*inflight.pop(g), venv.step_wait())
-                slots = [i for i in members if observations[i] is not None]
-                if not slots:
-                    continue
-                acts = agent.act(slots, [observations[i] for i in slots])
-                finished = {slot: current.get(slot) for slot in slots}
-                flying = {slot: paths[slot] for slot in slots}  # an auto-reset gives the slot a new list
-                venv.step_async(dict(zip(slots, acts)))
-                inflight[g] = (slots, flying, finished)
-            if not inflight:
-                break
+        def act(g: int, members: list[int]):
+            slots = [i for i in members if observations[i] is not None]
+            if not slots:
+                return None
+            acts = agent.act(slots, [observations[i] for i in slots])
+            finished = {slot: current.get(slot) for slot in slots}
+            flying = {slot: paths[slot] for slot in slots}  # an auto-reset gives the slot a new list
+            return dict(zip(slots, acts)), (slots, flying, finished)
+
+        # group after group (`eval.pipeline_stages`, `VectorEnv.run_groups`)
+        venv.run_groups(act, lambda token, result: take(*token, result))
     return played

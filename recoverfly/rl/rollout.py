@@ -163,34 +163,27 @@ class Collector:
     @torch.no_grad()
     def _gather(self, more: Callable[[int], bool], steps: dict, gamma: float, lam: float, capacity: int) -> Rollout:
         """Step the running slots while `more(rounds the group has stepped)`, group after group
-        (`VectorEnv.groups`, the pipeline stages): a group's step runs in its workers while the
-        policy decodes the next group, and each group's results are taken in before it decodes
-        again. With one group this is the lockstep loop. `steps["n"]`: transitions so far."""
+        (`VectorEnv.run_groups`, the pipeline stages). `steps["n"]`: transitions so far."""
         venv = self.venv()
         rollout = Rollout(RolloutBuffer(capacity))
         segments: list[tuple[list[int], dict | None]] = []  # (buffer rows of a trajectory part, bootstrap obs)
         was_training = self.policy.training
         self.policy.eval()
-        groups = venv.groups
-        inflight: dict[int, tuple[list[int], list]] = {}  # group -> (its stepped slots, their actions)
-        rounds = [0] * len(groups)
-        while True:
-            for g, members in enumerate(groups):
-                if g in inflight:
-                    t0 = time.perf_counter()
-                    result = venv.step_wait()
-                    self.timings["env_s"] += time.perf_counter() - t0
-                    self._absorb(rollout, segments, *inflight.pop(g), result, steps)
-                    rounds[g] += 1
-                slots = [i for i in members if self._obs[i] is not None]
-                if not slots or not more(rounds[g]):
-                    continue
-                inflight[g] = (slots, self._decode(rollout.buffer, slots))
-                t0 = time.perf_counter()
-                venv.step_async({slot: a for slot, a in zip(slots, inflight[g][1])})
-                self.timings["env_s"] += time.perf_counter() - t0
-            if not inflight:
-                break
+        rounds = [0] * len(venv.groups)  # steps each group has taken in
+
+        def act(g: int, members: list[int]):
+            slots = [i for i in members if self._obs[i] is not None]
+            if not slots or not more(rounds[g]):
+                return None
+            actions = self._decode(rollout.buffer, slots)
+            return dict(zip(slots, actions)), (g, slots, actions)
+
+        def take(token, result) -> None:
+            g, slots, actions = token
+            self._absorb(rollout, segments, slots, actions, result, steps)
+            rounds[g] += 1
+
+        self.timings["env_s"] += venv.run_groups(act, take)
         buf = rollout.buffer
         for slot, flight in sorted(self._flights.items()):  # the epoch cuts the running episodes
             if flight.traj:

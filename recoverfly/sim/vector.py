@@ -445,6 +445,35 @@ class VectorEnv:
                 out.infos[i]["reset_info"] = info
         return out.obs, out.rewards, out.term, out.trunc, out.infos
 
+    def run_groups(self, act: Callable[[int, list[int]], tuple[dict[int, Any], Any] | None],
+                   take: Callable[[Any, tuple], None]) -> float:
+        """Step the groups in alternation until none has a step to send; returns the seconds
+        spent sending and waiting for steps.
+
+        For each group in turn: its step in flight is taken in (`take(token, step results)`),
+        then `act(group, its slots)` gives the next step's actions and a token for `take`, or
+        None when the group has nothing to step. A group's step runs in its workers while the
+        caller acts for the next group; with one group this is the lockstep loop. The order of
+        calls depends on the groups alone, so callers stay deterministic."""
+        inflight: dict[int, Any] = {}
+        env_s = 0.0
+        while True:
+            for g, members in enumerate(self.groups):
+                if g in inflight:
+                    t0 = time.perf_counter()
+                    result = self.step_wait()
+                    env_s += time.perf_counter() - t0
+                    take(inflight.pop(g), result)
+                nxt = act(g, members)
+                if nxt is None:
+                    continue
+                actions, inflight[g] = nxt
+                t0 = time.perf_counter()
+                self.step_async(actions)
+                env_s += time.perf_counter() - t0
+            if not inflight:
+                return env_s
+
     def _finish(self, results: dict[int, Any], actions: dict[int, Any], out: "_StepResult") -> dict[int, EpisodeRecord]:
         """Record one backend's step results; returns the next episodes of its finished slots."""
         pending: dict[int, EpisodeRecord] = {}
