@@ -7,8 +7,6 @@ on it.
 
 from __future__ import annotations
 
-import json
-import os
 import shutil
 from pathlib import Path
 
@@ -17,11 +15,10 @@ import yaml
 from recoverfly.config import PRESETS_DIR, RecoverflyConfig
 from recoverfly.errors import ConfigError, MissingPrerequisite, UserError
 from recoverfly.io import atomic_dir, make_output_dir, output_errors, output_lock, waiting_for_locks, write_json
-from recoverfly.report.runs import TRAIN_SEEDS_FILE
+from recoverfly.experiments import mark_experiment, same_experiment, share, write_seed_listing
 
 STUDIES_DIR = PRESETS_DIR / "studies"
 BASELINES = ("expert", "random", "fixed")
-VARIANT_FILE = "variant.json"  # a study variant's experiment key (`variant_key`)
 
 
 def evaluate_fresh(cfg: RecoverflyConfig, policy: str, out: Path) -> dict:
@@ -61,20 +58,24 @@ def seed_dir(cfg: RecoverflyConfig, run_dir: Path, seed: int) -> Path:
     return Path(run_dir) if seed == cfg.run.seed else Path(run_dir) / f"seed{seed}"
 
 
-def train_and_evaluate(cfg: RecoverflyConfig, run_dir: Path, init: Path) -> None:
+def train_and_evaluate(cfg: RecoverflyConfig, run_dir: Path, init: Path, root: Path | None = None) -> None:
     """Every training seed of one RL variant from the same initial policy, each trained and
     evaluated into its own directory (skipped when up to date, resumed when interrupted);
-    `train_seeds.json` lists them for the report."""
+    `train_seeds.json` lists them for the report. When the run directory `root` (default:
+    `run_dir`, the pipeline's) already holds this experiment finished, nothing is trained:
+    `train_seeds.json` lists that one's seeds (`recoverfly.experiments`)."""
+    source = same_experiment(cfg, run_dir, Path(root or run_dir))
+    if source is not None:
+        share(cfg, run_dir, source)
+        return
+    mark_experiment(cfg, run_dir, None)
     seeds = cfg.run.training_seeds
     for seed in seeds:
         scfg = cfg if seed == cfg.run.seed else cfg.with_overrides({"run.seed": seed})
         sdir = seed_dir(cfg, run_dir, seed)
         final = train_stages(scfg, sdir, init)
         add_to_card(final, evaluate_fresh(scfg, str(final), sdir / "eval" / "final"))
-    listing = {"seeds": {str(s): seed_dir(cfg, run_dir, s).relative_to(run_dir).as_posix() for s in seeds}}
-    path = Path(run_dir) / TRAIN_SEEDS_FILE
-    if not path.is_file() or json.loads(path.read_text()) != listing:  # an up-to-date run stays untouched
-        write_json(path, listing)
+    write_seed_listing(run_dir, {str(s): seed_dir(cfg, run_dir, s) for s in seeds})
 
 
 def run_pipeline(cfg: RecoverflyConfig) -> Path:
@@ -91,6 +92,7 @@ def run_pipeline(cfg: RecoverflyConfig) -> Path:
         train_and_evaluate(cfg, run_dir, init)
         for name in BASELINES:
             evaluate_fresh(cfg, name, run_dir / "eval" / name)
+        _start_from(_init_evaluations(run_dir), run_dir / "eval" / "init")
         add_to_card(init, evaluate_fresh(cfg, str(init), run_dir / "eval" / "init"))
         build_report(cfg, "all", [run_dir], run_dir / "report")
     return run_dir / "report" / "report.md"
@@ -126,12 +128,10 @@ def _run_study(cfg: RecoverflyConfig, study: str, spec: dict, study_dir: Path) -
         # A study's `set` holds what all its variants share (the sweep's training semantics)
         vcfg = cfg.with_overrides({**spec.get("set", {}), **variant["set"], "run.dir": str(vdir),
                                    "data.dir": str(cfg.data_dir)})
-        share_experiment(vcfg, vdir)
-        train_and_evaluate(vcfg, vdir, init)
+        train_and_evaluate(vcfg, make_output_dir(vdir), init, root=cfg.run_dir)
     # Last, so that a pipeline running alongside has usually evaluated the same policy by then.
     init_eval = study_dir / "init" / "eval" / "init"
-    for done in [cfg.run_dir / "eval" / "init", *sorted(study_dir.parent.glob("*/init/eval/init"))]:
-        _start_from(done, init_eval)
+    _start_from(_init_evaluations(cfg.run_dir), init_eval)
     evaluate_fresh(cfg, str(init), init_eval)
     kind = spec.get("kind", study)  # a study's layout: its own name, or `kind` (val_sweep is a sweep)
     write_json(study_dir / "study.json", {"study": study, "kind": kind, "train_seeds": cfg.run.training_seeds,
@@ -142,45 +142,20 @@ def _run_study(cfg: RecoverflyConfig, study: str, spec: dict, study_dir: Path) -
     return study_dir
 
 
-def variant_key(cfg: RecoverflyConfig) -> str:
-    """What a study variant's results depend on: every setting but where and how it runs
-    (`section_hash`), and its training seeds. Equal keys are the same experiment."""
-    sections = sorted(name for name, value in cfg.to_dict().items() if isinstance(value, dict))
-    return f"{cfg.section_hash(*sections)}-seeds-{'.'.join(map(str, cfg.run.training_seeds))}"
+def _init_evaluations(root: Path) -> list[Path]:
+    """Where a run directory's evaluations of its initial policy live: the pipeline's, then
+    each study's."""
+    return [Path(root) / "eval" / "init", *sorted((Path(root) / "studies").glob("*/init/eval/init"))]
 
 
-def _key_of(vdir: Path) -> str | None:
-    path = vdir / VARIANT_FILE
-    return json.loads(path.read_text()).get("key") if path.is_file() else None
-
-
-def share_experiment(cfg: RecoverflyConfig, vdir: Path) -> None:
-    """Run each experiment once per run directory: a variant that another study already holds
-    (the ablations' ID 1 is the ppo study's token-level PPO; their ID 4 is the sampling study's
-    curriculum) becomes a link to that variant's directory, which `train_and_evaluate` then
-    finds up to date, or resumes. A link whose experiment changed is replaced (the study made it)."""
-    key = variant_key(cfg)
-    if vdir.is_symlink():
-        if _key_of(vdir) == key:
-            return
-        vdir.unlink()
-    if not vdir.exists():
-        studies = vdir.parent.parent
-        same = [d for d in sorted(studies.glob(f"*/*")) if d != vdir and not d.is_symlink() and _key_of(d) == key]
-        if same:
-            vdir.symlink_to(os.path.relpath(same[0], vdir.parent), target_is_directory=True)
-            return
-    make_output_dir(vdir)
-    if _key_of(vdir) != key:
-        write_json(vdir / VARIANT_FILE, {"key": key})
-
-
-def _start_from(done: Path, out: Path) -> None:
-    """Seed `out` with an evaluation already done (the pipeline's, of the same initial policy):
-    `evaluate` then plays only what is missing, or starts over if its protocol differs."""
-    if not out.exists() and (done / "eval_meta.json").is_file():
+def _start_from(done: list[Path], out: Path) -> None:
+    """Seed `out` with the first evaluation of the same initial policy already done (the
+    pipeline's or another study's): `evaluate` then plays only what is missing, or starts over
+    if its protocol differs."""
+    ready = [d for d in done if d != out and (d / "eval_meta.json").is_file()]
+    if not out.exists() and ready:
         with atomic_dir(out) as tmp:  # a kill leaves no half copy that evaluate would take for done
-            shutil.copytree(done, tmp, dirs_exist_ok=True)
+            shutil.copytree(ready[0], tmp, dirs_exist_ok=True)
 
 
 def build_report(cfg: RecoverflyConfig, kind: str, run_dirs: list[Path], out: Path | None,

@@ -2,6 +2,7 @@
 `kind` picks the report layout; the variants run without training anything here."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -20,7 +21,7 @@ def calls(tmp_path, monkeypatch):
     seen = {"variants": [], "report": []}
     monkeypatch.setattr("recoverfly.data.prepare.prepare_data", lambda cfg: None)
     monkeypatch.setattr("recoverfly.rl.bc.pretrain", lambda cfg, **k: tmp_path / "init")
-    monkeypatch.setattr(pipeline, "train_and_evaluate", lambda cfg, d, init: seen["variants"].append((d.name, cfg)))
+    monkeypatch.setattr(pipeline, "train_and_evaluate", lambda cfg, d, init, **k: seen["variants"].append((d.name, cfg)))
     monkeypatch.setattr(pipeline, "evaluate_fresh", lambda cfg, policy, out: {})
     monkeypatch.setattr(pipeline, "build_report", lambda cfg, kind, dirs, out: seen["report"].append(kind))
     return seen
@@ -47,36 +48,75 @@ def test_the_val_sweep_study_is_valid_for_default():
     assert spec["kind"] == "sweep"
 
 
-def test_a_variant_another_study_holds_is_linked_not_retrained(calls, tmp_path):
-    studies = pipeline.STUDIES_DIR
-    (studies / "other.yaml").write_text(
-        "study: other\nset: {ppo.policy_lr: 1.0e-3, ppo.global_batch: 16}\nvariants:\n"
-        "  - {name: same, set: {ppo.policy_lr: 2.0e-3}}\n  - {name: new, set: {ppo.policy_lr: 3.0e-3}}\n")
-    cfg = load_config("tiny", [f"run.dir={tmp_path / 'run'}"])
-    mine = pipeline.run_study(cfg, "mine")
-    (mine / "init/eval/init").mkdir(parents=True)
-    (mine / "init/eval/init/eval_meta.json").write_text("{}")  # the first study's evaluation of the init
-    other = pipeline.run_study(cfg, "other")
-    assert (other / "same").is_symlink() and (other / "same").resolve() == (mine / "b").resolve()
-    assert not (other / "new").is_symlink() and (other / "new" / pipeline.VARIANT_FILE).is_file()
-    assert (other / "init/eval/init/eval_meta.json").is_file()  # started from the first study's
-    # the linked variant is trained through the link, with its own config
-    linked = [(d, c) for d, c in calls["variants"] if d == "same"]
-    assert linked[0][1].run_dir == other / "same" and linked[0][1].ppo.policy_lr == 2e-3
+def test_an_experiment_another_study_holds_is_shared_not_retrained(tmp_path, monkeypatch):
+    """The ablations' ID 1 is the ppo study's token-level PPO: the second study trains nothing
+    and lists the first one's seed directories; the pipeline shares a study's RecoverFly."""
+    studies = tmp_path / "studies"
+    studies.mkdir()
+    (studies / "first.yaml").write_text("study: first\nvariants:\n  - {name: a, set: {ppo.policy_lr: 2.0e-3}}\n")
+    (studies / "second.yaml").write_text(
+        "study: second\nvariants:\n  - {name: same, set: {ppo.policy_lr: 2.0e-3}}\n"
+        "  - {name: new, set: {ppo.policy_lr: 3.0e-3}}\n")
+    monkeypatch.setattr(pipeline, "STUDIES_DIR", studies)
+    monkeypatch.setattr("recoverfly.data.prepare.prepare_data", lambda cfg: None)
+    monkeypatch.setattr("recoverfly.rl.bc.pretrain", lambda cfg, **k: tmp_path / "init")
+    trained = []
 
-    # the experiment changes: the link goes, the first study's variant is untouched
-    key_b = (mine / "b" / pipeline.VARIANT_FILE).read_text()
-    (studies / "other.yaml").write_text(
-        "study: other\nvariants:\n  - {name: same, set: {ppo.policy_lr: 4.0e-3}}\n")
-    pipeline.run_study(cfg, "other")
-    assert not (other / "same").is_symlink() and (other / "same").is_dir()
-    assert (mine / "b" / pipeline.VARIANT_FILE).read_text() == key_b
+    def train_stages(cfg, sdir, init):
+        trained.append(Path(sdir).relative_to(cfg.run_dir.parent.parent.parent if "studies" in str(sdir) else cfg.run_dir))
+        (Path(sdir) / "stage1").mkdir(parents=True, exist_ok=True)
+        return Path(sdir) / "stage1"
+
+    found = {}  # evaluation directory -> whether it held an evaluation before `evaluate` ran
+
+    def evaluate_fresh(cfg, policy, out):
+        found[Path(out).relative_to(tmp_path).as_posix()] = (Path(out) / "eval_meta.json").is_file()
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / "eval_meta.json").write_text("{}")
+        return {}
+
+    monkeypatch.setattr(pipeline, "train_stages", train_stages)
+    monkeypatch.setattr(pipeline, "evaluate_fresh", evaluate_fresh)
+    monkeypatch.setattr(pipeline, "add_to_card", lambda stage, metrics: None)
+    monkeypatch.setattr(pipeline, "build_report", lambda cfg, kind, dirs, out: None)
+    cfg = load_config("tiny", [f"run.dir={tmp_path / 'run'}", "run.train_seeds=[0,1]", "ppo.policy_lr=2.0e-3"])
+    first = pipeline.run_study(cfg, "first")
+    assert sorted(map(str, trained)) == ["studies/first/a", "studies/first/a/seed1"]
+    second = pipeline.run_study(cfg, "second")
+    assert sorted(map(str, trained))[2:] == ["studies/second/new", "studies/second/new/seed1"]  # not `same`
+    listing = json.loads((second / "same" / "train_seeds.json").read_text())["seeds"]
+    assert listing == {"0": "../../first/a", "1": "../../first/a/seed1"}
+    from recoverfly.report.runs import seed_runs
+    assert {s: d.resolve() for s, d in seed_runs(second / "same").items()} == \
+        {"0": (first / "a").resolve(), "1": (first / "a" / "seed1").resolve()}
+    assert json.loads((second / "same" / "variant.json").read_text())["same_as"] == "../../first/a"
+    assert not found["run/studies/first/init/eval/init"]
+    assert found["run/studies/second/init/eval/init"]  # the init evaluation started from first's
+
+    # the pipeline's RecoverFly run is the same experiment as first/a: shared too
+    monkeypatch.setattr("recoverfly.rl.bc.pretrain", lambda cfg, **k: tmp_path / "init")
+    n = len(trained)
+    pipeline.run_pipeline(cfg)
+    assert len(trained) == n and found["run/eval/init"]
+    assert json.loads((tmp_path / "run" / "train_seeds.json").read_text())["seeds"] == \
+        {"0": "studies/first/a", "1": "studies/first/a/seed1"}
+
+    # the experiment changes: `same` trains its own, first/a stays as it was
+    before = (first / "a" / "variant.json").read_text()
+    (studies / "second.yaml").write_text("study: second\nvariants:\n  - {name: same, set: {ppo.policy_lr: 4.0e-3}}\n")
+    pipeline.run_study(cfg, "second")
+    assert sorted(map(str, trained))[-2:] == ["studies/second/same", "studies/second/same/seed1"]
+    assert json.loads((second / "same" / "train_seeds.json").read_text())["seeds"] == {"0": ".", "1": "seed1"}
+    assert json.loads((second / "same" / "variant.json").read_text())["same_as"] is None
+    assert (first / "a" / "variant.json").read_text() == before
 
 
 def test_variant_key_covers_settings_and_training_seeds_not_where_it_runs(tmp_path):
+    from recoverfly.experiments import variant_key
+
     cfg = load_config("tiny")
-    key = pipeline.variant_key(cfg)
-    assert pipeline.variant_key(cfg.with_overrides({"run.dir": str(tmp_path), "run.threads": 1})) == key
-    assert pipeline.variant_key(cfg.with_overrides({"ppo.policy_lr": 5e-3})) != key
-    assert pipeline.variant_key(cfg.with_overrides({"eval.seeds": [7]})) != key
-    assert pipeline.variant_key(cfg.with_overrides({"run.train_seeds": [0, 5]})) != key
+    key = variant_key(cfg)
+    assert variant_key(cfg.with_overrides({"run.dir": str(tmp_path), "run.threads": 1})) == key
+    assert variant_key(cfg.with_overrides({"ppo.policy_lr": 5e-3})) != key
+    assert variant_key(cfg.with_overrides({"eval.seeds": [7]})) != key
+    assert variant_key(cfg.with_overrides({"run.train_seeds": [0, 5]})) != key

@@ -1,0 +1,81 @@
+"""One experiment, trained once per run directory.
+
+A study variant and the pipeline's RecoverFly run are experiments: their key (`variant_key`)
+is every setting but where and how they run, plus their training seeds. When a run directory
+already holds a finished experiment with the same key (the ablations' ID 1 is the ppo study's
+token-level PPO; their ID 4 is the sampling study's curriculum and the pipeline's RecoverFly),
+a second one trains nothing: its `train_seeds.json` lists the first one's seed directories
+(relative paths), which the report reads as its own. `variant.json` holds each one's key and,
+for a shared one, where it points.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from recoverfly.config import RecoverflyConfig
+from recoverfly.io import write_json
+from recoverfly.report.runs import TRAIN_SEEDS_FILE, seed_runs
+
+VARIANT_FILE = "variant.json"
+STUDIES = "studies"
+
+
+def variant_key(cfg: RecoverflyConfig) -> str:
+    """Every setting but where and how it runs (`section_hash`), and the training seeds."""
+    sections = sorted(name for name, value in cfg.to_dict().items() if isinstance(value, dict))
+    return f"{cfg.section_hash(*sections)}-seeds-{'.'.join(map(str, cfg.run.training_seeds))}"
+
+
+def _read(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _finished_here(cand: Path, key: str, seeds: list[int]) -> bool:
+    """`cand` trained this experiment itself (not shared) and every training seed is done:
+    `train_seeds.json` is written once all are trained and evaluated."""
+    meta = _read(cand / VARIANT_FILE)
+    listing = _read(cand / TRAIN_SEEDS_FILE).get("seeds", {})
+    return meta.get("key") == key and meta.get("same_as") is None and sorted(listing) == sorted(map(str, seeds))
+
+
+def same_experiment(cfg: RecoverflyConfig, run_dir: Path, root: Path) -> Path | None:
+    """A finished experiment with `cfg`'s key elsewhere in the run directory `root` (the
+    pipeline's run, or a variant of any study), else None."""
+    key, seeds = variant_key(cfg), cfg.run.training_seeds
+    if _finished_here(Path(run_dir), key, seeds):
+        return None  # it holds its own
+    candidates = [root, *sorted(p for p in (root / STUDIES).glob("*/*") if p.is_dir())]
+    for cand in candidates:
+        if cand.resolve() != Path(run_dir).resolve() and _finished_here(cand, key, seeds):
+            return cand
+    return None
+
+
+def mark_experiment(cfg: RecoverflyConfig, run_dir: Path, same_as: Path | None) -> None:
+    """Write `variant.json`: the key, and the experiment this one shares (None: its own)."""
+    meta = {"key": variant_key(cfg), "same_as": None if same_as is None else os.path.relpath(same_as, run_dir)}
+    before = _read(Path(run_dir) / VARIANT_FILE)
+    if before == meta:
+        return
+    if before.get("same_as") is not None:  # it trains its own now: the listing of the other's goes
+        (Path(run_dir) / TRAIN_SEEDS_FILE).unlink(missing_ok=True)
+    write_json(Path(run_dir) / VARIANT_FILE, meta)
+
+
+def write_seed_listing(run_dir: Path, seeds: dict[str, Path]) -> None:
+    """`train_seeds.json`: seed -> its directory relative to `run_dir` (an up-to-date one is
+    left untouched)."""
+    listing = {"seeds": {s: Path(os.path.relpath(d, run_dir)).as_posix() for s, d in seeds.items()}}
+    path = Path(run_dir) / TRAIN_SEEDS_FILE
+    if _read(path) != listing:
+        write_json(path, listing)
+
+
+def share(cfg: RecoverflyConfig, run_dir: Path, source: Path) -> None:
+    """Make `run_dir` read `source`'s training seeds as its own, training nothing."""
+    mark_experiment(cfg, run_dir, source)
+    theirs = seed_runs(source)
+    write_seed_listing(run_dir, {str(s): theirs[str(s)] for s in cfg.run.training_seeds})
