@@ -27,34 +27,9 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 from recoverfly.errors import DataError
+from recoverfly.eval.episode_fields import (EVAL_SPLIT_NAMES, METRIC_KEYS, RESULT_KEYS, SUBSETS,  # noqa: F401
+                                            TEST_SPLIT_NAMES, canonical_split, spl_term)
 from recoverfly.io import make_output_dir, write_bytes
-
-TEST_SPLIT_NAMES: tuple[str, ...] = ("seen", "unseen-map", "unseen-object")  # the paper's tables, `--split all`
-EVAL_SPLIT_NAMES: tuple[str, ...] = (*TEST_SPLIT_NAMES, "val")
-SUBSETS: tuple[str, ...] = ("full", "easy", "hard")
-METRIC_KEYS: tuple[str, ...] = ("NE", "SR", "OSR", "SPL")
-RESULT_KEYS: tuple[str, ...] = (
-    "episode_id", "split", "scene", "difficulty", "seed", "success", "oracle_success",
-    "ne", "path_length", "gt_length", "steps", "termination",
-)
-_SPLIT_ALIASES = {f"test-{name}": name for name in TEST_SPLIT_NAMES}
-
-
-def canonical_split(name: str) -> str:
-    """Map a file split name ("test-seen") or a CLI name ("seen") to the metrics name."""
-    split = _SPLIT_ALIASES.get(name, name)
-    if split not in EVAL_SPLIT_NAMES:
-        raise DataError(f"unknown evaluation split {name!r}; expected one of {', '.join(EVAL_SPLIT_NAMES)}")
-    return split
-
-
-def spl_term(success: bool, gt_length: float, path_length: float, success_radius: float = 20.0) -> float:
-    """One episode's SPL contribution in [0, 1] (see the module docstring for L <= 0)."""
-    ref = float(gt_length) - success_radius
-    if not success or ref <= 0.0:
-        return 0.0
-    return ref / max(ref, float(path_length))
-
 
 def summarize(results: Sequence[Mapping[str, Any]], success_radius: float = 20.0) -> dict[str, Any]:
     """NE (m), SR, OSR, SPL (%) and n over a list of episode results; None metrics if empty."""
@@ -150,7 +125,7 @@ def aggregate(
 def _add_intervals(entry: dict[str, Any], rows: Sequence[Mapping[str, Any]], split: str,
                    success_radius: float) -> None:
     """`{metric}_ci` per subset: the bootstrap interval over the split's tasks."""
-    from recoverfly.eval.stats import estimate
+    from recoverfly.eval.stats import estimate  # scipy loads only where intervals are computed
 
     for subset in SUBSETS:
         for key in METRIC_KEYS:

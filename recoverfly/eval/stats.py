@@ -26,9 +26,9 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from scipy import stats
 
-from recoverfly.eval.metrics import canonical_split, spl_term
+from recoverfly.eval.episode_fields import METRIC_KEYS, canonical_split, spl_term
 
-METRICS: tuple[str, ...] = ("NE", "SR", "OSR", "SPL")
+METRICS = METRIC_KEYS
 CONFIDENCE = 0.95
 RESAMPLES = 9999
 RNG_SEED = 20211  # any fixed value: intervals are reproducible, not tuned
