@@ -28,6 +28,7 @@ from transformers import AutoModelForCausalLM, LlamaConfig, LlamaForCausalLM, Pr
 
 from recoverfly.config.policy import LoraConfig, PolicyConfig
 from recoverfly.policy.actions import ActionGrammar
+from recoverfly.policy.vlm import text_decoder
 
 
 def _grid(tokens: int) -> tuple[int, int]:
@@ -120,15 +121,6 @@ def resize_embeddings(model: PreTrainedModel, size: int) -> None:
                   if m is not None}
         for weight in tables.values():
             weight[old:] = weight[:old].mean(0, keepdim=True)
-
-
-def text_decoder(model: nn.Module) -> nn.Module:
-    """The base language model (hidden states out, no head): `get_decoder()` down to the model
-    that is its own decoder (OpenVLA's `language_model` is a whole causal LM, LLaVA's is not)."""
-    decoder = model.get_decoder()
-    while hasattr(decoder, "get_decoder") and decoder.get_decoder() is not decoder:
-        decoder = decoder.get_decoder()
-    return decoder
 
 
 class VlaPolicy(nn.Module):

@@ -29,6 +29,15 @@ from recoverfly.errors import CheckpointError
 TOWER_NAMES = ("vision_tower", "vision_model", "visual", "vision_encoder", "vision_backbone")
 
 
+def text_decoder(model: nn.Module) -> nn.Module:
+    """The base language model (hidden states out, no head): `get_decoder()` down to the model
+    that is its own decoder (OpenVLA's `language_model` is a whole causal LM, LLaVA's is not)."""
+    decoder = model.get_decoder()
+    while hasattr(decoder, "get_decoder") and decoder.get_decoder() is not decoder:
+        decoder = decoder.get_decoder()
+    return decoder
+
+
 def is_vlm_config(config: Any) -> bool:
     """Whether a transformers config belongs to an image-text-to-text (vision-to-seq) model."""
     from transformers.models.auto.modeling_auto import MODEL_FOR_IMAGE_TEXT_TO_TEXT_MAPPING_NAMES
@@ -112,8 +121,6 @@ def vision_tower(model: nn.Module) -> nn.Module:
 
 def language_model_prefix(model: nn.Module) -> str:
     """Dotted name of the language model inside the VLM (where LoRA goes)."""
-    from recoverfly.policy.model import text_decoder
-
     decoder = text_decoder(model)
     for name, module in model.named_modules():
         if module is decoder:
