@@ -243,7 +243,8 @@ def _train_seeds_text(entries: Sequence[Entry]) -> str:
         return "one training seed per row"
     parts = {", ".join(seeds): [] for _, seeds in multi}
     for label, seeds in multi:
-        parts[", ".join(seeds)].append(label)
+        if label not in parts[", ".join(seeds)]:  # a policy in several comparisons is named once
+            parts[", ".join(seeds)].append(label)
     rest = "; one for the others" if len(multi) < len({e.label for e in entries}) else ""
     return "; ".join(f"training seeds {k} ({', '.join(v)})" for k, v in parts.items()) + rest
 

@@ -262,3 +262,11 @@ def test_study_tables_show_std_and_seeds(helpers):
     assert p.rows[0].cells[2].std == 2.25 and "seeds 1, 42, 12345" in p.notes[-1]
     one = ppo_table([Entry("one seed", helpers.sr_metrics(dict(zip(helpers.SPLITS, (1.0, 2.0, 3.0))), seeds=("1",)))])
     assert one.rows[0].cells[1].std is None          # a single seed: no ± shown
+
+
+def test_training_seed_note_names_each_policy_once():
+    from recoverfly.report.tables import _train_seeds_text
+
+    runs = {"0": [], "1": []}
+    a, b = Entry("ID 1", None, episodes=runs), Entry("ID 2", None, episodes=runs)
+    assert _train_seeds_text([a, b, b, a]) == "training seeds 0, 1 (ID 1, ID 2)"
