@@ -61,3 +61,18 @@ def transitions_by_split(
     tests = lambda rs: [r for r in rs if canonical_split(r["split"]) in TEST_SPLIT_NAMES]
     out["all"] = paired_transitions(tests(baseline_results), tests(new_results))
     return out
+
+
+def transitions_over_pairs(
+    pairs: Sequence[tuple[Sequence[Mapping[str, Any]], Sequence[Mapping[str, Any]]]]
+) -> dict[str, dict[str, Any]]:
+    """`transitions_by_split` over several (baseline, new) pairs of evaluations, one per
+    training seed: the counts (and unmatched results) summed, the ratios from the sums."""
+    per = [transitions_by_split(b, a) for b, a in pairs]
+    out: dict[str, dict[str, Any]] = {}
+    for split in dict.fromkeys(s for p in per for s in p):
+        parts = [p[split] for p in per if split in p]
+        total = {k: sum(x[k] for x in parts) for k in ("SS", "SF", "FS", "FF", "unmatched_baseline", "unmatched_new")}
+        out[split] = {**transitions_from_counts(total["SS"], total["SF"], total["FS"], total["FF"]),
+                      "unmatched_baseline": total["unmatched_baseline"], "unmatched_new": total["unmatched_new"]}
+    return out

@@ -29,11 +29,11 @@ from recoverfly.config.data import DataConfig
 from recoverfly.errors import DataError, MissingPrerequisite, UserError
 from recoverfly.io import make_output_dir, write_text
 from recoverfly.eval.metrics import EVAL_SPLIT_NAMES, TEST_SPLIT_NAMES, read_episode_results, read_jsonl
-from recoverfly.eval.transitions import transitions_by_split
+from recoverfly.eval.transitions import transitions_over_pairs
 from recoverfly.report import claims, figures
 from recoverfly.rl import log_keys
 from recoverfly.report.render import FORMATS, to_markdown, to_rich, write_table
-from recoverfly.report.runs import ROOT_SEED, load_evaluations, seed_runs
+from recoverfly.report.runs import ROOT_SEED, TRAIN_SEEDS_FILE, load_evaluations, seed_runs
 from recoverfly.report.tables import (
     SPLIT_LABELS, Comparison, Entry, Table, ablation_table, comparison_table, main_table, ppo_table, replay_table,
     sampling_table, sweep_table,
@@ -352,19 +352,42 @@ def _replay_pair(run_dirs: Sequence[Path]) -> tuple[Evaluated, Evaluated, str]:
                     "(baseline, new)")
 
 
+def _seed_episodes(ev: Evaluated, notes: list[str]) -> dict[str, list[dict]] | None:
+    """Training seed -> the episode results of `ev`'s evaluation in that seed's directory
+    (one entry, `ROOT_SEED`, for an untrained policy or a single-seed run); None if any is missing."""
+    if ev.train_dir is None or not (Path(ev.train_dir) / TRAIN_SEEDS_FILE).is_file():
+        eps = _episodes_or_note(ev.episodes, notes)
+        return None if eps is None else {ROOT_SEED: eps}
+    rel = ev.episodes.relative_to(ev.train_dir)
+    out = {s: _episodes_or_note(d / rel, notes) for s, d in seed_runs(ev.train_dir).items()}
+    return None if any(v is None for v in out.values()) else out
+
+
+def _seed_pairs(base: dict[str, list], new: dict[str, list], notes: list[str]) -> list[tuple[list, list]]:
+    """(baseline, new) per training seed; a single policy on one side pairs with each seed of
+    the other. Seeds that one side lacks are named and left out."""
+    if len(base) == 1 or len(new) == 1:
+        return [(b, a) for b in base.values() for a in new.values()]
+    lacking = sorted(set(base) ^ set(new))
+    if lacking:
+        notes.append(f"training seed {', '.join(lacking)} on one side only: left out")
+    return [(base[s], new[s]) for s in base if s in new]
+
+
 def replay_section(run_dirs: Sequence[Path], fig_dir: Path | None = None) -> Section:
     """Table 6 between any two evaluated policies on the same tasks (see `_replay_pair`); with
     `fig_dir`, also Figures 6 and 7 of the new policy's training, when it was trained."""
     base, new, name = _replay_pair([Path(p) for p in run_dirs])
     notes: list[str] = []
-    base_eps = _episodes_or_note(base.episodes, notes)
-    new_eps = _episodes_or_note(new.episodes, notes)
-    if base_eps is not None and new_eps is not None:
-        by_split: dict[str, Any] = transitions_by_split(base_eps, new_eps)
+    base_eps, new_eps = _seed_episodes(base, notes), _seed_episodes(new, notes)
+    pairs = _seed_pairs(base_eps, new_eps, notes) if base_eps is not None and new_eps is not None else None
+    if pairs:
+        by_split: dict[str, Any] = transitions_over_pairs(pairs)
         notes.append(f"Baseline episodes: {base.episodes}; new episodes: {new.episodes}")
-        several = [e.label for e in (base, new) if e.train_dir is not None and len(seed_runs(e.train_dir)) > 1]
-        if several:
-            notes.append(f"{', '.join(several)}: the run's own training seed only (not pooled over its seeds)")
+        seeds = sorted({s for eps in (base_eps, new_eps) for s in eps if s != ROOT_SEED})
+        if seeds:
+            notes.append(f"Pooled over training seeds {', '.join(seeds)}: each seed's policy paired with the other "
+                         "side's of the same seed (or with its single policy) on the same tasks; counts summed")
     else:
         by_split = {s: None for s in (*TEST_SPLIT_NAMES, "all")}
     title = f"Paired outcome transitions: {base.label} → {new.label}"
@@ -374,7 +397,11 @@ def replay_section(run_dirs: Sequence[Path], fig_dir: Path | None = None) -> Sec
         if new.train_dir is None:
             section.notes.append(f"no training figures: {new.label} is not a trained policy")
         else:
-            _replay_figures(new.train_dir, Path(fig_dir), section)
+            seeds = seed_runs(new.train_dir)
+            first_seed, first_dir = next(iter(seeds.items()))
+            if len(seeds) > 1:
+                section.notes.append(f"Figures 6 and 7: {new.label}, training seed {first_seed} (not pooled)")
+            _replay_figures(first_dir, Path(fig_dir), section)
     return section
 
 

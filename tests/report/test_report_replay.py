@@ -130,3 +130,18 @@ def test_missing_eval_dir_is_named(run_dir, tmp_path):
     report("replay", [run_dir / "eval" / "expert", run_dir / "eval" / "final"], tmp_path / "out", formats=["md"])
     md = (tmp_path / "out" / "replay.md").read_text()
     assert f"missing: {run_dir / 'eval' / 'expert' / 'episodes.jsonl'}" in md and "| Seen | – |" in md
+
+
+def test_table6_pools_training_seeds_pair_by_pair(tmp_path):
+    """Two runs with training seeds 0 and 1: seed 0 pairs with seed 0, 1 with 1, counts summed."""
+    base, new = tmp_path / "runs" / "base", tmp_path / "runs" / "new"
+    for run, seeds in ((base, (lambda s, i, seed: i == 0, lambda s, i, seed: i < 2)),
+                       (new, (lambda s, i, seed: i < 2, lambda s, i, seed: i < 2))):
+        write_eval(run, "final", episodes(seeds[0]))
+        write_eval(run / "seed1", "final", episodes(seeds[1]))
+        (run / "train_seeds.json").write_text(json.dumps({"seeds": {"0": ".", "1": "seed1"}}))
+    report("replay", [base, new], tmp_path / "out", formats=["md"])
+    md = (tmp_path / "out" / "replay.md").read_text()
+    # seed 0: S->S 3, F->S 3, F->F 6 per split; seed 1: S->S 6, F->F 6 -> summed
+    assert "| Seen | 9 | 0 | 3 | 12 | +3 |" in md
+    assert "Pooled over training seeds 0, 1" in md
