@@ -8,8 +8,8 @@ run:
   - 2
   device: cpu
   dtype: float32
-  threads: 1
-  num_workers: 2
+  threads: null
+  num_workers: 0
   tensorboard: false
 sim:
   image_size: 64
