@@ -28,7 +28,8 @@ def canonical_split(name: str) -> str:
 
 
 def spl_term(success: bool, gt_length: float, path_length: float, success_radius: float = 20.0) -> float:
-    """One episode's SPL contribution in [0, 1] (see the module docstring for L <= 0)."""
+    """One episode's SPL contribution in [0, 1]: S * max(L / max(L, P), 0), L = gt_length - success_radius
+    (TravelUAV's `calculate_spl`; L <= 0 scores 0, see eval/metrics.py)."""
     ref = float(gt_length) - success_radius
     if not success or ref <= 0.0:
         return 0.0

@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import yaml
 from rich.text import Text
@@ -397,11 +397,7 @@ def replay_section(run_dirs: Sequence[Path], fig_dir: Path | None = None) -> Sec
         if new.train_dir is None:
             section.notes.append(f"no training figures: {new.label} is not a trained policy")
         else:
-            seeds = seed_runs(new.train_dir)
-            first_seed, first_dir = next(iter(seeds.items()))
-            if len(seeds) > 1:
-                section.notes.append(f"Figures 6 and 7: {new.label}, training seed {first_seed} (not pooled)")
-            _replay_figures(first_dir, Path(fig_dir), section)
+            _replay_figures(seed_runs(new.train_dir), Path(fig_dir), section)
     return section
 
 
@@ -417,21 +413,36 @@ def _cold_start(run_dir: Path, stage1_log: list[dict] | None, section: Section) 
     return cold
 
 
-def _replay_figures(run_dir: Path, fig_dir: Path, section: Section) -> None:
+def _replay_figures(seed_dirs: Mapping[str, Path], fig_dir: Path, section: Section) -> None:
     """Figure 6 (failure events during training, cold start included) and Figure 7 (final pool
-    states) of one run."""
-    logs, missing = stage_logs(run_dir)
-    if not logs:
-        section.notes += [f"missing: {p}" for p in missing]
-    else:
-        stage1 = None if run_dir / STAGES[0] / "log.jsonl" in missing else logs[0]
-        section.figures.append(figures.failure_events_figure(
-            [r for stage in logs for r in stage], fig_dir / "failure_events.png", _cold_start(run_dir, stage1, section)))
-    pools = [run_dir / s / "replay_pool.json" for s in reversed(STAGES) if (run_dir / s / "replay_pool.json").is_file()]
-    if pools:
-        section.figures.append(figures.replay_states_figure(_read_json(pools[0]), fig_dir / "replay_pool.png"))
-    else:
-        section.notes.append(f"missing: {run_dir}/stage*/replay_pool.json")
+    states) of a run, summed over its training seeds (`seed_dirs`: seed -> directory)."""
+    records: list[dict] | None = []
+    entries: list[dict] | None = []
+    cold: dict[str, int] = {}
+    for run_dir in seed_dirs.values():
+        logs, missing = stage_logs(run_dir)
+        if not logs:
+            section.notes += [f"missing: {p}" for p in missing]
+            records = None
+        elif records is not None:
+            records += [r for stage in logs for r in stage]
+            stage1 = None if run_dir / STAGES[0] / "log.jsonl" in missing else logs[0]
+            for name, n in (_cold_start(run_dir, stage1, section) or {}).items():
+                cold[name] = cold.get(name, 0) + int(n)
+        pools = [run_dir / s / "replay_pool.json" for s in reversed(STAGES) if (run_dir / s / "replay_pool.json").is_file()]
+        if not pools:
+            section.notes.append(f"missing: {run_dir}/stage*/replay_pool.json")
+            entries = None
+        elif entries is not None:
+            entries += _read_json(pools[0]).get("entries", [])
+    if records is not None:
+        section.figures.append(figures.failure_events_figure(records, fig_dir / "failure_events.png", cold or None))
+    if entries is not None:
+        section.figures.append(figures.replay_states_figure({"entries": entries}, fig_dir / "replay_pool.png"))
+    seeds = [s for s in seed_dirs if s != ROOT_SEED]
+    if len(seeds) > 1:
+        section.notes.append(f"Figures 6 and 7 (failure events, final replay pools): summed over training seeds "
+                             f"{', '.join(seeds)}")
 
 
 def learning_curves(run_dir: Path, fig_dir: Path, section: Section) -> None:
@@ -538,16 +549,13 @@ def run_scale(run_dir: Path) -> str | None:
 
 
 def training_figures(run_dir: Path, fig_dir: Path, rare_threshold: int | None = None) -> Section:
-    """Learning curves, Figures 6, 7 and 9 from a run dir's stage logs (Figures 6 and 7 of its
-    first training seed), replay pool and dataset manifest, and the trajectory figure; the
+    """Learning curves, Figures 6, 7 and 9 from a run dir's stage logs (Figures 6 and 7 summed
+    over its training seeds), replay pools and dataset manifest, and the trajectory figure; the
     curriculum's `rare_threshold` marks Figure 9's rare scenes (a note says when it is not given)."""
     run_dir, fig_dir = Path(run_dir), Path(fig_dir)
     section = Section(f"Training ({run_dir})")
     learning_curves(run_dir, fig_dir, section)
-    first_seed, first_dir = next(iter(seed_runs(run_dir).items()))
-    if first_seed != ROOT_SEED and len(seed_runs(run_dir)) > 1:
-        section.notes.append(f"failure events and replay pool: training seed {first_seed}")
-    _replay_figures(first_dir, fig_dir, section)
+    _replay_figures(seed_runs(run_dir), fig_dir, section)
     trajectory_figure(run_dir, fig_dir, section)
     manifest = _dataset_dir(run_dir) / "manifest.json"
     if manifest.is_file():

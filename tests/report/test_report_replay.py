@@ -145,3 +145,20 @@ def test_table6_pools_training_seeds_pair_by_pair(tmp_path):
     # seed 0: S->S 3, F->S 3, F->F 6 per split; seed 1: S->S 6, F->F 6 -> summed
     assert "| Seen | 9 | 0 | 3 | 12 | +3 |" in md
     assert "Pooled over training seeds 0, 1" in md
+
+
+def test_figures_6_and_7_sum_the_training_seeds(tmp_path, monkeypatch):
+    run = tmp_path / "runs" / "two"
+    entry = {"task_id": "t", "scene": "s0", "failure": "collision", "state": "active", "attempts": 0}
+    write_stage(run, "stage1", [0.1], {"collision": 2}, pool=[entry])
+    write_stage(run / "seed1", "stage1", [0.2], {"collision": 3, "stuck": 1}, pool=[entry, {**entry, "state": "solved"}])
+    (run / "train_seeds.json").write_text(json.dumps({"seeds": {"0": ".", "1": "seed1"}}))
+    seen = {}
+    monkeypatch.setattr(figures, "failure_events_figure",
+                        lambda records, path, cold=None: seen.setdefault("events", figures.failure_event_counts(records)))
+    monkeypatch.setattr(figures, "replay_states_figure",
+                        lambda pool, path: seen.setdefault("pool", figures.pool_state_counts(pool)))
+    section = build.training_figures(run, tmp_path / "fig")
+    assert seen["events"]["collision"] == 5 and seen["events"]["stuck"] == 1
+    assert seen["pool"]["active"] == 2 and seen["pool"]["solved"] == 1
+    assert any("summed over training seeds 0, 1" in n for n in section.notes)
