@@ -41,7 +41,7 @@ def test_version_and_python_m():
 
 
 @pytest.mark.parametrize("command, choices", [
-    (["evaluate"], ["seen|unseen-map", "expert|random|fixed|DIR", "default|paper", "tiny|PATH]"]),
+    (["evaluate"], ["seen|unseen-map", "expert|random|fixed|DIR", "default|earlier_semantics|paper", "tiny|PATH]"]),
     (["train"], ["[1|2]"]),
     (["study"], ["ablations|sampling|ppo|val_sweep"]),
     (["report"], ["main|ablations|sampling|replay|ppo|all"]),
