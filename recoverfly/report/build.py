@@ -358,8 +358,8 @@ def _seed_episodes(ev: Evaluated, notes: list[str]) -> dict[str, list[dict]] | N
     if ev.train_dir is None or not (Path(ev.train_dir) / TRAIN_SEEDS_FILE).is_file():
         eps = _episodes_or_note(ev.episodes, notes)
         return None if eps is None else {ROOT_SEED: eps}
-    rel = ev.episodes.relative_to(ev.train_dir)
-    out = {s: _episodes_or_note(d / rel, notes) for s, d in seed_runs(ev.train_dir).items()}
+    evals = seed_evals(ev.train_dir, ev.episodes.parent.name)
+    out = {s: _episodes_or_note(d / ev.episodes.name, notes) for s, d in evals.items()}
     return None if any(v is None for v in out.values()) else out
 
 
