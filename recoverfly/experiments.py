@@ -24,9 +24,11 @@ STUDIES = "studies"
 
 
 def variant_key(cfg: RecoverflyConfig) -> str:
-    """Every setting but where and how it runs (`section_hash`), and the training seeds."""
+    """Every setting but where and how it runs (`section_hash`; the evaluation's pipeline
+    stages too: each episode's result does not depend on them), and the training seeds."""
     sections = sorted(name for name, value in cfg.to_dict().items() if isinstance(value, dict))
-    return f"{cfg.section_hash(*sections)}-seeds-{'.'.join(map(str, cfg.run.training_seeds))}"
+    digest = cfg.section_hash(*sections, without={"eval": ("pipeline_stages",)})
+    return f"{digest}-seeds-{'.'.join(map(str, cfg.run.training_seeds))}"
 
 
 def _read(path: Path) -> dict:

@@ -8,6 +8,7 @@ padding (re-padding through `PolicyInputs.cat` is therefore safe).
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -73,10 +74,25 @@ def images_to_tensor(obs: dict[str, Any]) -> torch.Tensor:
     return torch.stack(views).float().div_(255.0)
 
 
+_PROMPT_IDS: "weakref.WeakKeyDictionary[Any, dict[tuple[int, str], tuple[int, ...]]]" = weakref.WeakKeyDictionary()
+_PROMPT_CACHE_SIZE = 65536  # distinct prompts kept per tokenizer (the benchmark's are a few hundred)
+
+
 def prompt_ids(tokenizer: Any, prompt: str) -> list[int]:
-    """`<s> prompt Action:` as token ids."""
-    text = f"{prompt.strip()} {ACTION_SUFFIX}".strip()
-    return [tokenizer.bos_token_id] + list(tokenizer(text, add_special_tokens=False)["input_ids"])
+    """`<s> prompt Action:` as token ids. Memoised per tokenizer: an episode's prompt repeats at
+    every step, and tokenising 16 of them cost ~1.8 ms of a ~11 ms policy step (issue 12)."""
+    try:
+        cache = _PROMPT_IDS.setdefault(tokenizer, {})
+    except TypeError:  # a tokenizer that cannot be weakly referenced: no cache
+        cache = None
+    key = (len(tokenizer), prompt)  # the vocabulary's size: tokens added later give a new entry
+    ids = cache.get(key) if cache is not None else None
+    if ids is None:
+        text = f"{prompt.strip()} {ACTION_SUFFIX}".strip()
+        ids = (tokenizer.bos_token_id, *tokenizer(text, add_special_tokens=False)["input_ids"])
+        if cache is not None and len(cache) < _PROMPT_CACHE_SIZE:
+            cache[key] = ids
+    return list(ids)
 
 
 def build_inputs(policy: Any, obs_list: Sequence[dict[str, Any]], device: torch.device | str | None = None) -> PolicyInputs:

@@ -19,6 +19,9 @@ eval:
   # seeds cannot.
   seeds: [1]
   num_envs: 16
+  # lockstep: on 2 cores the policy shares the envs' cores, and two stages were 0.77x one on
+  # val (issue 12); each episode's result is the same either way
+  pipeline_stages: 1
 bc:
   epochs: 8
   augment: true        # corrective states (the TravelUAV-DA analogue): +14 pp seen SR in our runs

@@ -138,6 +138,7 @@ def bc_epoch(policy, samples, loop: TrainLoop, batch_size: int, gen: torch.Gener
     """One pass over the samples in the generator's order, one optimiser step per batch:
     (losses, token accuracies, the last step's grad norm)."""
     losses, accs, grad_norm = [], [], 0.0
+    policy.eval()  # every forward runs in eval mode (`decode.eval_mode`): set once, not at every step
     for idx in _batches(len(samples), batch_size, gen):
         loss, acc = _bc_step(policy, samples, idx, grad=True)
         grad_norm = loop.step(loss)

@@ -23,13 +23,12 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from typing import Callable
-
 import torch
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.rl import log_keys as K
 from recoverfly.rl.buffer import RolloutBuffer
+from recoverfly.rl.reference import Reference
 
 
 def update_passes(update_epochs: int, transitions: int, rollout_batch: int) -> int:
@@ -66,7 +65,7 @@ def ppo_update(
     cfg: RecoverflyConfig,
     loop,
     generator: torch.Generator,
-    reference: Callable | None = None,
+    reference: Reference | None = None,
     world_size: int = 1,
     value_only: bool = False,
 ) -> dict[str, float]:
@@ -74,7 +73,7 @@ def ppo_update(
     `train/` metrics (and the rollout's advantage statistics).
 
     `loop` is the `TrainLoop` (gradient accumulation, all-reduce, clipped step, LR schedule).
-    `reference(inputs, tokens, mask) -> log_dists` gives the frozen reference's distributions.
+    `reference` (`rl.reference.Reference`) gives the frozen reference's distributions.
     `value_only` (a critic warm-up epoch): only the value head learns, from c_v L_V; the policy
     is not updated, so it stays equal to its reference (KL 0, not recomputed).
     """
@@ -102,9 +101,9 @@ def ppo_update(
     ref_all = None
     if reference is not None and not value_only and p.reference_pass == "rollout":
         with torch.no_grad():
-            ref_all = torch.cat([reference(buffer.policy_inputs(policy, rows), tokens[rows.to(dev)], masks[rows.to(dev)],
-                                           visual=visual(rows))
-                                 for rows in torch.arange(n).split(micro_batch)]) if n else None
+            ref_all = torch.cat(reference.many(
+                (buffer.policy_inputs(policy, rows), tokens[rows.to(dev)], masks[rows.to(dev)], visual(rows))
+                for rows in torch.arange(n).split(micro_batch))) if n else None
     sums: dict[str, float] = defaultdict(float)
     micro_count = steps = 0
     lrs = loop.lrs()  # the learning rates of the update's first optimizer step

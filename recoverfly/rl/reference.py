@@ -6,25 +6,49 @@ full fine-tuning it is a frozen deep copy taken before the first update.
 
 from __future__ import annotations
 
+import contextlib
 import copy
+from collections.abc import Iterable
+
+import torch
 
 from recoverfly.config import RecoverflyConfig
 from recoverfly.policy.decode import evaluate_actions
 
 
-def reference_fn(policy, cfg: RecoverflyConfig):
+class Reference:
     """The frozen reference's log-distributions over the valid action tokens: `ref(inputs,
     tokens, mask, visual=None)`, `visual` the policy's visual tokens of the inputs when its
     vision encoder is frozen (the adapter-disabled reference shares it; a full fine-tune's
-    frozen copy encodes the images itself)."""
-    if cfg.ppo.finetune == "lora":
-        def ref(inputs, tokens, mask, visual=None):
-            with policy.reference_mode():
-                return evaluate_actions(policy, inputs, tokens, mask, temperature=cfg.ppo.temperature,
-                                        visual=visual).log_dists
-        return ref
-    frozen = copy.deepcopy(policy).eval()
-    for p in frozen.parameters():
-        p.requires_grad_(False)
-    return lambda inputs, tokens, mask, visual=None: evaluate_actions(frozen, inputs, tokens, mask,
-                                                                      temperature=cfg.ppo.temperature).log_dists
+    frozen copy encodes the images itself). `many` runs several batches in one switch to the
+    reference (disabling a peft adapter walks every module: ~4 ms a switch)."""
+
+    def __init__(self, policy, cfg: RecoverflyConfig) -> None:
+        self.temperature = cfg.ppo.temperature
+        self.shared = cfg.ppo.finetune == "lora"
+        if self.shared:
+            self.model = policy
+        else:
+            self.model = copy.deepcopy(policy).eval()
+            for p in self.model.parameters():
+                p.requires_grad_(False)
+
+    def _mode(self) -> contextlib.AbstractContextManager:
+        return self.model.reference_mode() if self.shared else contextlib.nullcontext()
+
+    def _dists(self, inputs, tokens, mask, visual=None) -> torch.Tensor:
+        return evaluate_actions(self.model, inputs, tokens, mask, temperature=self.temperature,
+                                visual=visual if self.shared else None).log_dists
+
+    def __call__(self, inputs, tokens, mask, visual=None) -> torch.Tensor:
+        with self._mode():
+            return self._dists(inputs, tokens, mask, visual)
+
+    def many(self, batches: Iterable[tuple]) -> list[torch.Tensor]:
+        """`[ref(*batch) for batch in batches]`, switched to the reference once."""
+        with self._mode():
+            return [self._dists(*batch) for batch in batches]
+
+
+def reference_fn(policy, cfg: RecoverflyConfig) -> Reference:
+    return Reference(policy, cfg)
