@@ -32,11 +32,21 @@ def test_the_visual_cache_is_bit_identical(tmp_path):
 def test_the_reference_runs_once_per_rollout(tmp_path, mode, passes):
     rows = []
 
-    def counting(ref):
-        def wrapped(inputs, tokens, mask, visual=None):
+    class Counting:  # counts the rows the reference is run on, one batch at a time or many
+        def __init__(self, ref):
+            self.ref = ref
+
+        def __call__(self, inputs, tokens, mask, visual=None):
             rows.append(len(inputs))
-            return ref(inputs, tokens, mask, visual=visual)
-        return wrapped
+            return self.ref(inputs, tokens, mask, visual=visual)
+
+        def many(self, batches):
+            batches = list(batches)
+            rows.extend(len(batch[0]) for batch in batches)
+            return self.ref.many(batches)
+
+    def counting(ref):
+        return Counting(ref)
 
     cfg = tiny_cfg(update_epochs=passes, rollout_batch=48, global_batch=16, micro_batch=8, reference_pass=mode)
     metrics, _ = _update(cfg, tmp_path, counting)
@@ -47,3 +57,22 @@ def test_the_reference_runs_once_per_rollout(tmp_path, mode, passes):
     # the same reference, rounded in other batches: the KL agrees to fp32 rounding
     assert metrics[K.KL_REF] == pytest.approx(again[K.KL_REF], rel=1e-4, abs=1e-9)
     assert metrics[K.KL_REF] > 0
+
+
+def test_many_batches_in_one_switch_give_each_batch_its_own_result():
+    cfg = tiny_cfg(update_epochs=1, rollout_batch=48, global_batch=16, micro_batch=8)
+    policy = lora_policy(cfg)
+    with torch.no_grad():  # an adapter that moves the policy: the reference must switch it off
+        for name, p in policy.named_parameters():
+            if "lora_B" in name:
+                p.normal_(0, 0.05)
+    buf = sampled_buffer(policy, 24, chunk=24, visual=True)
+    ref = reference_fn(policy, cfg)
+    batches = [(buf.policy_inputs(policy, rows), buf.tokens[rows], buf.mask[rows], buf.visual[rows])
+               for rows in torch.arange(24).split(8)]
+    together = ref.many(batches)
+    assert all(torch.equal(a, ref(*batch)) for a, batch in zip(together, batches, strict=True))
+    assert policy.peft_model.active_adapters == ["default"]  # the adapter is back on
+    from recoverfly.policy.decode import evaluate_actions
+    live = evaluate_actions(policy, *batches[0][:3], temperature=cfg.ppo.temperature, visual=batches[0][3]).log_dists
+    assert not torch.equal(live, together[0])
