@@ -24,6 +24,26 @@ Job = tuple[EpisodeRecord, int]  # (episode, evaluation seed)
 Watch = Callable[[Job, dict, list, bool], None]
 
 
+def next_job(queue: deque[Job], scene: str | None, lookahead: int) -> Job | None:
+    """The job a freed slot plays next: the first of the next `lookahead` queued jobs in the
+    slot's last scene, else the head of the queue (None when it is empty).
+
+    Each env slot keeps one world (`UavVlnEnv.max_worlds`); a job in another scene builds a new
+    one, ~60 ms of a worker's time, against ~5 ms for a step (issue 12: 39 of 40 `val` resets
+    built a world in queue order). An episode's result does not depend on its slot or on what
+    its world played before (`tests/eval/test_runner.py`), so this changes only the speed; the
+    short look-ahead keeps the queue's longest-routes-first order, which keeps the tail short."""
+    if not queue:
+        return None
+    if scene is not None:
+        for k in range(min(lookahead, len(queue))):
+            if queue[k][0].scene == scene:
+                job = queue[k]
+                del queue[k]
+                return job
+    return queue.popleft()
+
+
 def _xyz(position) -> list[float]:
     return [round(float(v), 3) for v in position]
 
@@ -102,7 +122,8 @@ def run_jobs(
         return episode
 
     def source(slot: int) -> EpisodeRecord | None:
-        job = queue.popleft() if queue else None
+        last = current.get(slot)
+        job = next_job(queue, last[0].scene if last is not None else None, n)
         current[slot] = job
         return None if job is None else start(slot, job)
 
