@@ -29,10 +29,11 @@ def next_job(queue: deque[Job], scene: str | None, lookahead: int) -> Job | None
     slot's last scene, else the head of the queue (None when it is empty).
 
     Each env slot keeps one world (`UavVlnEnv.max_worlds`); a job in another scene builds a new
-    one, ~60 ms of a worker's time, against ~5 ms for a step (issue 12: 39 of 40 `val` resets
-    built a world in queue order). An episode's result does not depend on its slot or on what
-    its world played before (`tests/eval/test_runner.py`), so this changes only the speed; the
-    short look-ahead keeps the queue's longest-routes-first order, which keeps the tail short."""
+    one, ~60 ms of a worker's time, against ~5 ms for a step (issue 12: 108 of the first 120
+    `seen` resets in queue order, 47 with this rule). An episode's result does not depend on its
+    slot or on what its world played before (`tests/eval/test_runner_scenes.py`), so this
+    changes only the speed; the short look-ahead keeps the queue's longest-routes-first order,
+    which keeps the tail short."""
     if not queue:
         return None
     if scene is not None:
