@@ -74,7 +74,7 @@ def images_to_tensor(obs: dict[str, Any]) -> torch.Tensor:
     return torch.stack(views).float().div_(255.0)
 
 
-_PROMPT_IDS: "weakref.WeakKeyDictionary[Any, dict[tuple[int, str], tuple[int, ...]]]" = weakref.WeakKeyDictionary()
+_PROMPT_IDS: "weakref.WeakKeyDictionary[Any, dict[tuple[int, int, str], tuple[int, ...]]]" = weakref.WeakKeyDictionary()
 _PROMPT_CACHE_SIZE = 65536  # distinct prompts kept per tokenizer (the benchmark's are a few hundred)
 
 
@@ -85,7 +85,7 @@ def prompt_ids(tokenizer: Any, prompt: str) -> list[int]:
         cache = _PROMPT_IDS.setdefault(tokenizer, {})
     except TypeError:  # a tokenizer that cannot be weakly referenced: no cache
         cache = None
-    key = (len(tokenizer), prompt)  # the vocabulary's size: tokens added later give a new entry
+    key = (len(tokenizer), tokenizer.bos_token_id, prompt)  # tokens added or BOS changed later: a new entry
     ids = cache.get(key) if cache is not None else None
     if ids is None:
         text = f"{prompt.strip()} {ACTION_SUFFIX}".strip()

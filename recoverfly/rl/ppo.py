@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
+
 import torch
 
 from recoverfly.config import RecoverflyConfig

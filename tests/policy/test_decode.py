@@ -138,3 +138,20 @@ def test_pose_is_not_used(policy, obs):
         o["front_depth"] = o["front_depth"] * 0
     b = build_inputs(policy, obs)
     assert torch.equal(act(policy, a, greedy=True).tokens, act(policy, b, greedy=True).tokens)
+
+
+def test_eval_mode_switches_a_training_module_and_leaves_an_evaluating_one_alone():
+    import torch
+
+    from recoverfly.policy.decode import eval_mode
+
+    net = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Dropout(0.5))
+    with eval_mode(net):
+        assert not net.training and not net[1].training
+    assert net.training and net[1].training  # back to training
+    net.eval()
+    calls = []
+    net.train = lambda mode=True: calls.append(mode)  # an evaluating module is not walked again
+    with eval_mode(net):
+        assert not net[1].training
+    assert calls == [] and not net.training

@@ -1,5 +1,6 @@
 from recoverfly.config.sim import ActionRanges
 from recoverfly.policy.actions import ActionGrammar
+from recoverfly.policy.inputs import prompt_ids
 from recoverfly.policy.tokenizer import bind_grammar, build_tokenizer, load_tokenizer
 from recoverfly.sim.prompt import DIRECTION_PHRASES
 
@@ -38,3 +39,19 @@ def test_save_load_round_trip(tmp_path):
     assert back(text)["input_ids"] == tok(text)["input_ids"]
     assert bind_grammar(G, back).token_ids == bind_grammar(G, tok).token_ids
     assert back.padding_side == "left"
+
+
+def test_prompt_ids_are_remembered_per_tokenizer_and_follow_its_vocabulary():
+    tok = build_tokenizer(TEXTS, G, vocab_size=512)
+    prompt = "Fly to your right and find the zebra."
+    fresh = [tok.bos_token_id] + tok(f"{prompt} Action:", add_special_tokens=False)["input_ids"]
+    assert prompt_ids(tok, prompt) == fresh
+    first = prompt_ids(tok, prompt)
+    first.append(-1)  # the caller's list is its own
+    assert prompt_ids(tok, prompt) == fresh
+    assert tok.unk_token_id in fresh
+    tok.add_special_tokens({"additional_special_tokens": ["zebra."]}, replace_extra_special_tokens=False)
+    grown = prompt_ids(tok, prompt)  # a token added later: tokenised again, not the stale ids
+    assert grown != fresh and tok.convert_tokens_to_ids("zebra.") in grown
+    other = build_tokenizer(["fly zebra"], G, vocab_size=64)
+    assert prompt_ids(other, prompt) == [other.bos_token_id] + other(f"{prompt} Action:", add_special_tokens=False)["input_ids"]

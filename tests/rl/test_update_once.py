@@ -45,11 +45,8 @@ def test_the_reference_runs_once_per_rollout(tmp_path, mode, passes):
             rows.extend(len(batch[0]) for batch in batches)
             return self.ref.many(batches)
 
-    def counting(ref):
-        return Counting(ref)
-
     cfg = tiny_cfg(update_epochs=passes, rollout_batch=48, global_batch=16, micro_batch=8, reference_pass=mode)
-    metrics, _ = _update(cfg, tmp_path, counting)
+    metrics, _ = _update(cfg, tmp_path, Counting)
     assert sum(rows) == 48 * (1 if mode == "rollout" else passes)
     other = tiny_cfg(update_epochs=passes, rollout_batch=48, global_batch=16, micro_batch=8,
                  reference_pass="micro_batch" if mode == "rollout" else "rollout")
