@@ -136,7 +136,7 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     from recoverfly.rl import log_keys
     from recoverfly.rl.ppo import planned_optimizer_steps, ppo_update
     from recoverfly.rl.rollout import Collector
-    from recoverfly.rl.reference import reference_fn
+    from recoverfly.rl.reference import Reference
     from recoverfly.sim.vector import VectorEnv
 
     configure_torch(cfg.run.threads)
@@ -159,7 +159,7 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
                                                         episode_source=episode_source, scene_lookup=scene_lookup,
                                                         object_builder=object_builder, groups=cfg.ppo.pipeline_stages)
 
-    reference = reference_fn(policy, cfg)
+    reference = Reference(policy, cfg)
 
     gen = torch.Generator().manual_seed(0)
     collector = Collector(policy, factory, cfg.ppo.num_envs, cfg.ppo.temperature, gen)
@@ -186,7 +186,7 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     # overhead stays out of the timed updates); every update has the same work per transition.
     twin = copy.deepcopy(policy)
     flops, _ = count_flops(lambda: ppo_update(twin, rollout.buffer, cfg, _BackwardOnly(twin),
-                                              torch.Generator().manual_seed(0), reference=reference_fn(twin, cfg)))
+                                              torch.Generator().manual_seed(0), reference=Reference(twin, cfg)))
     result = {
         "rollout_env_steps_per_s": steps / roll_s,
         "update_tokens_per_s": tokens / update_s,

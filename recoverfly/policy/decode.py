@@ -76,12 +76,11 @@ def eval_mode(module: torch.nn.Module) -> Iterator[None]:
     if not module.training:
         yield
         return
-    was = module.training
     module.eval()
     try:
         yield
     finally:
-        module.train(was)
+        module.train()
 
 
 def position_ids_from_mask(mask: torch.Tensor) -> torch.Tensor:

@@ -80,7 +80,8 @@ _PROMPT_CACHE_SIZE = 65536  # distinct prompts kept per tokenizer (the benchmark
 
 def prompt_ids(tokenizer: Any, prompt: str) -> list[int]:
     """`<s> prompt Action:` as token ids. Memoised per tokenizer: an episode's prompt repeats at
-    every step, and tokenising 16 of them cost ~1.8 ms of a ~11 ms policy step (issue 12)."""
+    every step, and tokenising 16 of them costs ~1.0 ms of an ~11 ms policy step (0.15 ms
+    remembered; issue 12)."""
     try:
         cache = _PROMPT_IDS.setdefault(tokenizer, {})
     except TypeError:  # a tokenizer that cannot be weakly referenced: no cache

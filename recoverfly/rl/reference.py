@@ -21,7 +21,7 @@ class Reference:
     tokens, mask, visual=None)`, `visual` the policy's visual tokens of the inputs when its
     vision encoder is frozen (the adapter-disabled reference shares it; a full fine-tune's
     frozen copy encodes the images itself). `many` runs several batches in one switch to the
-    reference (disabling a peft adapter walks every module: ~4 ms a switch)."""
+    reference (disabling a peft adapter walks every module: ~2.4 ms a switch on `default`)."""
 
     def __init__(self, policy, cfg: RecoverflyConfig) -> None:
         self.temperature = cfg.ppo.temperature
@@ -48,7 +48,3 @@ class Reference:
         """`[ref(*batch) for batch in batches]`, switched to the reference once."""
         with self._mode():
             return [self._dists(*batch) for batch in batches]
-
-
-def reference_fn(policy, cfg: RecoverflyConfig) -> Reference:
-    return Reference(policy, cfg)

@@ -39,7 +39,7 @@ from recoverfly.rl.loop import (TrainLoop, check_not_finished_elsewise, check_re
                                 configure_torch, print_memory_report, seed_everything, state_meta)
 from recoverfly.rl.optim import split_params
 from recoverfly.rl.ppo import planned_optimizer_steps, ppo_update, rank_batches
-from recoverfly.rl.reference import reference_fn
+from recoverfly.rl.reference import Reference
 from recoverfly.rl.replay import EpisodeMixer, FailurePool
 from recoverfly.rl.rollout import (Collector, EpisodeOutcome, Rollout, event_counts, mean_or_zero, sorted_counts,
                                    step_event_counts)
@@ -246,7 +246,7 @@ class StageRun:
         prepare_finetune(policy, cfg)
         if dist.is_main:
             print_memory_report(policy, dist.device)
-        self.reference = reference_fn(policy, cfg)
+        self.reference = Reference(policy, cfg)
         schedule_steps = cfg.ppo.rollout_epochs if cfg.ppo.lr_schedule_unit == "epoch" else planned_optimizer_steps(cfg)
         self.loop = TrainLoop(policy, self.out, split_params(policy),
                               {"policy": cfg.ppo.policy_lr, "value": cfg.ppo.value_lr}, cfg.ppo.weight_decay,

@@ -8,7 +8,8 @@ from recoverfly.policy.checkpoint import load_policy, save_policy
 from recoverfly.policy.decode import act, evaluate_actions
 from recoverfly.policy.model import enable_lora
 from recoverfly.rl.losses import exact_kl
-from recoverfly.rl.trainer import prepare_finetune, reference_fn
+from recoverfly.rl.reference import Reference
+from recoverfly.rl.trainer import prepare_finetune
 
 
 def _adapted_checkpoint(policy, cfg, path):
@@ -33,7 +34,7 @@ def test_continue_trains_the_start_adapter_and_the_kl_starts_at_exactly_zero(pol
     cfg = cfg.with_overrides({"ppo.adapter": "continue"})
     learner = load_policy(start, cfg)
     prepare_finetune(learner, cfg)
-    ref = reference_fn(learner, cfg)
+    ref = Reference(learner, cfg)
     # the start adapter itself goes on training (not a fresh zero one)
     live = {n: p for n, p in learner.backbone.named_parameters() if ".default." in n}
     assert live and all(torch.equal(live[n], saved[n]) and live[n].requires_grad for n in saved)
@@ -66,6 +67,6 @@ def test_fresh_merges_the_start_adapter_and_adds_a_zero_one(policy, cfg, inputs,
     prepare_finetune(learner, cfg)
     assert learner.reference_adapter is None
     assert all(not p.any() for n, p in learner.backbone.named_parameters() if "lora_B" in n)
-    ref = reference_fn(learner, cfg)
+    ref = Reference(learner, cfg)
     assert _kl(learner, ref, inputs, act(learner, inputs, greedy=True), cfg)[1].item() == 0.0
     assert torch.equal(act(learner, inputs, greedy=True).tokens, out.tokens)  # merged = the adapted start policy

@@ -14,7 +14,7 @@ from ppo_fixtures import lora_policy, sampled_buffer, tiny_cfg, train_loop
 from recoverfly.rl import log_keys as K
 from recoverfly.rl.buffer import RolloutBuffer
 from recoverfly.rl.ppo import ppo_update
-from recoverfly.rl.trainer import reference_fn
+from recoverfly.rl.reference import Reference
 
 
 @pytest.fixture(autouse=True)
@@ -30,7 +30,7 @@ def _one_step(base, buf, micro: int, tmp_path):
     cfg = tiny_cfg(rollout_batch=320, global_batch=320, micro_batch=micro, update_epochs=1, policy_lr=1e-3, value_lr=1e-3)
     policy = copy.deepcopy(base)
     loop = train_loop(policy, cfg, tmp_path / f"m{micro}")
-    metrics = ppo_update(policy, buf, cfg, loop, torch.Generator().manual_seed(1), reference_fn(policy, cfg))
+    metrics = ppo_update(policy, buf, cfg, loop, torch.Generator().manual_seed(1), Reference(policy, cfg))
     return _trainable(policy), metrics
 
 
@@ -88,7 +88,7 @@ def test_critic_warmup_trains_the_value_head_only(tmp_path):
     value_names = {n for n, _ in policy.named_parameters() if n.startswith("value_head.")}
     before = _trainable(policy)
     metrics = ppo_update(policy, buf, cfg, train_loop(policy, cfg, tmp_path), torch.Generator().manual_seed(1),
-                         reference_fn(policy, cfg), value_only=True)
+                         Reference(policy, cfg), value_only=True)
     after = _trainable(policy)
     assert metrics[K.VALUE_ONLY] is True and metrics[K.OPTIMIZER_STEPS] == 2
     assert all(torch.equal(before[n], after[n]) for n in after if n not in value_names)  # LoRA untouched

@@ -9,14 +9,14 @@ from ppo_fixtures import lora_policy, sampled_buffer, tiny_cfg, train_loop
 
 from recoverfly.rl import log_keys as K
 from recoverfly.rl.ppo import ppo_update
-from recoverfly.rl.trainer import reference_fn
+from recoverfly.rl.reference import Reference
 
 
 def _update(cfg, tmp_path, reference_wrapper=lambda ref: ref):
     policy = lora_policy(cfg)
     buf = sampled_buffer(policy, 48, chunk=24, visual=True)
     metrics = ppo_update(policy, buf, cfg, train_loop(policy, cfg, tmp_path), torch.Generator().manual_seed(3),
-                         reference_wrapper(reference_fn(policy, cfg)))
+                         reference_wrapper(Reference(policy, cfg)))
     return metrics, {k: v.detach().clone() for k, v in policy.state_dict().items()}
 
 
@@ -64,7 +64,7 @@ def test_many_batches_in_one_switch_give_each_batch_its_own_result():
             if "lora_B" in name:
                 p.normal_(0, 0.05)
     buf = sampled_buffer(policy, 24, chunk=24, visual=True)
-    ref = reference_fn(policy, cfg)
+    ref = Reference(policy, cfg)
     batches = [(buf.policy_inputs(policy, rows), buf.tokens[rows], buf.mask[rows], buf.visual[rows])
                for rows in torch.arange(24).split(8)]
     together = ref.many(batches)
