@@ -1,4 +1,4 @@
-"""`recoverfly bench env|policy|train`: measured speed figures, printed (never asserted).
+"""`recoverfly bench env|policy|evaluate|train|pretrain`: measured speed figures, printed (never asserted).
 
 Each benchmark measures its baseline in the same run, so the printed ratios compare like
 with like on whatever machine runs them.
@@ -45,6 +45,22 @@ def bench_policy(cfg: RecoverflyConfig, console: Console | None = None) -> dict:
     console = console or Console()
     result = run(cfg)
     console.print(format_bench(result))
+    return result
+
+
+def bench_evaluate(cfg: RecoverflyConfig, policy: str | None = None, console: Console | None = None,
+                   turns: int = 2) -> dict:
+    """`evaluate`'s env steps/s with the policy in the loop against the same episodes replayed
+    without it (`eval.bench`), on the configured splits, seeds and `eval.max_episodes`."""
+    from recoverfly.data.prepare import load_dataset
+    from recoverfly.eval.agents import make_agent
+    from recoverfly.eval.bench import bench_evaluate as run, format_bench
+    from recoverfly.eval.evaluate import eval_jobs, eval_splits
+
+    console = console or Console()
+    jobs = eval_jobs(cfg, load_dataset(cfg))
+    result = run(cfg, make_agent(cfg, policy), jobs, turns)
+    console.print(format_bench(result, " + ".join(eval_splits(cfg))), soft_wrap=True)
     return result
 
 

@@ -379,6 +379,27 @@ def bench_policy_cmd(config: Optional[str] = ConfigOpt, set_: Optional[list[str]
     bench_policy(_load(config, set_))
 
 
+@bench_app.command("evaluate")
+@user_errors
+def bench_evaluate_cmd(
+    config: Optional[str] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
+    policy: Optional[str] = typer.Option(
+        None, "--policy", metavar="[expert|random|fixed|DIR]",
+        help="a baseline or a policy checkpoint directory (default: newest of stage2, stage1, init)"
+    ),
+    split: str = typer.Option("seen", "--split", metavar="[seen|unseen-map|unseen-object|all|val]",
+                              help="split(s) to play"),
+    episodes: int = typer.Option(96, "--episodes", min=0, help="the first N episodes of each split (0: all)"),
+    turns: int = typer.Option(2, "--turns", min=1, help="policy / replay turn pairs, alternated"),
+) -> None:
+    """evaluate's env steps/s with the policy in the loop against the same episodes replayed without it."""
+    from recoverfly.bench import bench_evaluate
+
+    cfg = _load(config, set_, {"eval.split": split, "eval.max_episodes": episodes or None})
+    bench_evaluate(cfg, policy, turns=turns)
+
+
 @bench_app.command("train")
 @user_errors
 def bench_train_cmd(config: Optional[str] = ConfigOpt, set_: Optional[list[str]] = SetOpt) -> None:

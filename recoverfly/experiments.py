@@ -24,10 +24,10 @@ STUDIES = "studies"
 
 
 def variant_key(cfg: RecoverflyConfig) -> str:
-    """Every setting but where and how it runs (`section_hash`; the evaluation's pipeline
-    stages too: each episode's result does not depend on them), and the training seeds."""
+    """Every setting but where and how it runs (`section_hash`; the evaluation's slots and
+    pipeline stages too: each episode's result does not depend on them), and the training seeds."""
     sections = sorted(name for name, value in cfg.to_dict().items() if isinstance(value, dict))
-    digest = cfg.section_hash(*sections, without={"eval": ("pipeline_stages",)})
+    digest = cfg.section_hash(*sections, without={"eval": ("num_envs", "pipeline_stages")})
     return f"{digest}-seeds-{'.'.join(map(str, cfg.run.training_seeds))}"
 
 

@@ -18,7 +18,7 @@ from recoverfly.data.prepare import load_dataset
 from recoverfly.errors import DataError, UserError
 from recoverfly.eval.agents import BASELINES, Agent, make_agent
 from recoverfly.eval.metrics import aggregate, check_results, metrics_bytes, write_metrics
-from recoverfly.eval.runner import episode_rules, run_jobs
+from recoverfly.eval.runner import Job, episode_rules, longest_first, run_jobs
 from recoverfly.io import append_line, make_output_dir, output_errors, output_lock, write_json, write_text
 from recoverfly.progress import Bars
 from recoverfly.sim.events import PAPER_RULES
@@ -117,6 +117,18 @@ def _read_meta(path: Path) -> dict:
     return old
 
 
+def eval_jobs(cfg: RecoverflyConfig, dataset) -> list[Job]:
+    """(episode, seed) for every configured split and evaluation seed (the first
+    `eval.max_episodes` episodes of each split, when set)."""
+    jobs = []
+    for split in eval_splits(cfg):
+        episodes = dataset.split(EVAL_SPLITS[split])
+        if cfg.eval.max_episodes:
+            episodes = episodes[: cfg.eval.max_episodes]
+        jobs += [(ep, seed) for seed in cfg.eval.seeds for ep in episodes]
+    return jobs
+
+
 def evaluate(
     cfg: RecoverflyConfig,
     policy: str | None = None,
@@ -139,7 +151,6 @@ def evaluate(
 def _evaluate_into(cfg: RecoverflyConfig, policy: str | None, out_dir: Path, agent: Agent, progress: bool,
                    dataset) -> EvalResult:
     """`evaluate` with the output directory locked."""
-    splits = eval_splits(cfg)
     seeds = list(cfg.eval.seeds)
     _check_meta(
         out_dir,
@@ -154,12 +165,7 @@ def _evaluate_into(cfg: RecoverflyConfig, policy: str | None, out_dir: Path, age
         },
     )
 
-    jobs = []
-    for split in splits:
-        episodes = dataset.split(EVAL_SPLITS[split])
-        if cfg.eval.max_episodes:
-            episodes = episodes[: cfg.eval.max_episodes]
-        jobs += [(ep, seed) for seed in seeds for ep in episodes]
+    jobs = eval_jobs(cfg, dataset)
     wanted = {(ep.id, seed) for ep, seed in jobs}
 
     episodes_path = out_dir / "episodes.jsonl"
@@ -184,10 +190,7 @@ def _evaluate_into(cfg: RecoverflyConfig, policy: str | None, out_dir: Path, age
                 bars.advance(bar)
 
             start, before = time.perf_counter(), len(done)
-            # longest reference first: the last episodes to start are the short ones, so the env
-            # slots run out of work together instead of a few long episodes stepping alone
-            # (which episode runs in which slot never changes its result)
-            run_jobs(cfg, agent, sorted(todo, key=lambda job: -job[0].reference_length), on_result)
+            run_jobs(cfg, agent, longest_first(todo), on_result)
             played = {"episodes": len(done) - before, "env_steps": sum(d["steps"] for d in done[before:]),
                       "seconds": time.perf_counter() - start}
 

@@ -24,6 +24,14 @@ Job = tuple[EpisodeRecord, int]  # (episode, evaluation seed)
 Watch = Callable[[Job, dict, list, bool], None]
 
 
+def longest_first(jobs: Iterable[Job]) -> list[Job]:
+    """The order `evaluate` plays its jobs in: longest reference route first, so the last
+    episodes to start are the short ones and the env slots run out of work together instead of
+    a few long episodes stepping alone (which episode runs in which slot never changes its
+    result)."""
+    return sorted(jobs, key=lambda job: -job[0].reference_length)
+
+
 def next_job(queue: deque[Job], scene: str | None, lookahead: int) -> Job | None:
     """The job a freed slot plays next: the first of the next `lookahead` queued jobs in the
     slot's last scene, else the head of the queue (None when it is empty).

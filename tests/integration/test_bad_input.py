@@ -266,7 +266,7 @@ def test_an_unreadable_train_state_is_called_unreadable(tiny_run, tmp_path):
 
 COMMANDS = [["config", "show"], ["prepare-data"], ["pretrain"], ["train", "--stage", "1"], ["train-stage1"],
             ["train-stage2"], ["evaluate"], ["pipeline"], ["study", "--study", "ppo"], ["report", "main"],
-            ["bench", "env"], ["bench", "policy"], ["bench", "train"], ["bench", "pretrain"], ["doctor", "."]]
+            ["bench", "env"], ["bench", "policy"], ["bench", "evaluate"], ["bench", "train"], ["bench", "pretrain"], ["doctor", "."]]
 
 
 @pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c))
