@@ -8,11 +8,13 @@ must come out equal (checked), so the ratio of their env steps/s is what the pol
 evaluation of these episodes, and nothing else. `bench env` measures another workload (train
 episodes, random cautious commands, no episode ends), so it bounds the simulator, not this.
 Turns alternate (policy, replay, policy, replay, ...) so a slow spell of the machine falls on
-both; the ratio is the median of the pairs.
+both; the ratio is the median of the pairs. The bound of perfect overlap (the envs' time and the
+policy's CPU time packed onto the cores) says how far any schedule could close the gap.
 """
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from typing import Any
@@ -27,13 +29,14 @@ TARGET = 0.85  # issue 12: the policy in the loop within 15% of the env alone
 
 
 class RecordingAgent:
-    """Wraps an agent: its actions per (episode, seed), and the seconds it spent acting."""
+    """Wraps an agent: its actions per (episode, seed), and the wall and CPU seconds (all of
+    this process's threads) it spent acting."""
 
     def __init__(self, agent: Agent) -> None:
         self.agent = agent
         self.name = agent.name
         self.actions: dict[tuple[str, int], list[dict]] = {}
-        self.seconds = 0.0
+        self.seconds = self.cpu_seconds = 0.0
         self._job: dict[int, tuple[str, int]] = {}
 
     def begin(self, slot: int, episode, seed: int) -> None:
@@ -42,9 +45,10 @@ class RecordingAgent:
         self.actions[self._job[slot]] = []
 
     def act(self, slots: list[int], observations: list[dict]) -> list[dict]:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         acts = self.agent.act(slots, observations)
         self.seconds += time.perf_counter() - t
+        self.cpu_seconds += time.process_time() - c
         for slot, action in zip(slots, acts, strict=True):
             self.actions[self._job[slot]].append(action)
         return acts
@@ -58,7 +62,7 @@ class ReplayAgent:
     def __init__(self, actions: dict[tuple[str, int], list[dict]]) -> None:
         self._actions = actions
         self._plan: dict[int, Any] = {}
-        self.seconds = 0.0
+        self.seconds = self.cpu_seconds = 0.0
 
     def begin(self, slot: int, episode, seed: int) -> None:
         self._plan[slot] = iter(self._actions[(episode.id, seed)])
@@ -95,6 +99,7 @@ def _turn(cfg: RecoverflyConfig, agent, jobs: list[Job]) -> dict:
     steps = sum(line["steps"] for line in lines)
     return {"lines": sorted(lines, key=lambda line: (line["episode_id"], line["seed"])), "seconds": seconds,
             "env_steps": steps, "steps_per_s": steps / seconds, "agent_share": agent.seconds / seconds,
+            "agent_cpu_s": agent.cpu_seconds, "env_busy_s": venvs[0].busy_at_close,
             "env_busy_shares": [b / seconds for b in venvs[0].busy_at_close]}
 
 
@@ -115,6 +120,12 @@ def bench_evaluate(cfg: RecoverflyConfig, agent: Agent, jobs: list[Job], turns: 
         if turn["lines"] != policy_turns[0]["lines"]:  # then the turns did not play the same episodes
             raise RuntimeError("bench evaluate: a turn's episode results differ from the first policy turn's")
     ratios = [p["steps_per_s"] / r["steps_per_s"] for p, r in zip(policy_turns, replay_turns, strict=True)]
+    # The bound of perfect overlap: the envs' time and the policy's CPU time packed onto the
+    # machine's cores with no wait at all. The envs' busy time stands for their CPU time, which
+    # holds while no more processes run than there are cores (lockstep, workers <= cores);
+    # oversubscribed, both times swell with waiting for a core and the bound means nothing.
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    bounds = [t["env_steps"] * cores / (sum(t["env_busy_s"]) + t["agent_cpu_s"]) for t in policy_turns]
     best = lambda turns_, key: statistics.median(t[key] for t in turns_)
     return {
         "episodes": len(jobs),
@@ -127,6 +138,9 @@ def bench_evaluate(cfg: RecoverflyConfig, agent: Agent, jobs: list[Job], turns: 
         "ratio": statistics.median(ratios),
         "ratios": ratios,
         "policy_share": best(policy_turns, "agent_share"),
+        "policy_cpu_per_step_ms": 1e3 * statistics.median(t["agent_cpu_s"] / t["env_steps"] for t in policy_turns),
+        "overlap_bound_steps_per_s": statistics.median(bounds),
+        "cores": cores,
         "policy_env_busy": policy_turns[-1]["env_busy_shares"],
         "replay_env_busy": replay_turns[-1]["env_busy_shares"],
         "target": TARGET,
@@ -143,7 +157,11 @@ def format_bench(r: dict, what: str) -> str:
         f"actions, no policy)\n"
         f"policy/replay  {r['ratio']:.2f}x (pairs: {', '.join(f'{x:.2f}' for x in r['ratios'])}; target >= "
         f"{r['target']:.2f}x)\n"
-        f"policy acting  {100 * r['policy_share']:.0f}% of the wall time\n"
+        f"policy acting  {100 * r['policy_share']:.0f}% of the wall time, {r['policy_cpu_per_step_ms']:.2f} ms of CPU "
+        f"per env step (all threads)\n"
+        f"overlap bound  {r['overlap_bound_steps_per_s']:.0f} env steps/s = "
+        f"{r['overlap_bound_steps_per_s'] / r['replay_steps_per_s']:.2f}x replayed (the envs' and the policy's "
+        f"time packed onto {r['cores']} cores, no wait)\n"
         f"env busy       {busy(r['policy_env_busy'])} with the policy, {busy(r['replay_env_busy'])} replayed "
         f"(per env backend, the wall time inside its envs)"
     )

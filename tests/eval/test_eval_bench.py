@@ -63,7 +63,9 @@ def test_bench_evaluate_prints_both_rates_and_their_ratio(tiny_run):
     replay = float(re.search(r"^replayed\s+(\d+) env steps/s", out, re.M).group(1))
     ratio = float(re.search(r"^policy/replay\s+([\d.]+)x \(pairs: [\d.]+, [\d.]+;", out, re.M).group(1))
     assert policy > 0 and replay > 0 and ratio > 0
-    assert re.search(r"^policy acting\s+\d+% of the wall time", out, re.M)
+    assert re.search(r"^policy acting\s+\d+% of the wall time, [\d.]+ ms of CPU per env step", out, re.M)
+    bound = float(re.search(r"^overlap bound\s+(\d+) env steps/s", out, re.M).group(1))
+    assert bound >= policy * 0.9  # no schedule beats packing the measured work onto the cores
 
 
 def test_bench_evaluate_without_a_dataset_is_one_line_exit_2(tmp_path):
