@@ -48,6 +48,8 @@ PRESETS = sorted(p.stem for p in (Path(__file__).parent / "presets").glob("*.yam
 ConfigOpt = typer.Option(None, "-c", "--config", metavar=f"[{'|'.join(PRESETS)}|PATH]",
                          help="preset name or YAML path (default: default)")
 SetOpt = typer.Option(None, "--set", help="override: section.key=value (repeatable)")
+PolicyOpt = typer.Option(None, "--policy", metavar="[expert|random|fixed|DIR]",
+                         help="a baseline or a policy checkpoint directory (default: newest of stage2, stage1, init)")
 
 
 def _fail(message: str) -> None:
@@ -235,10 +237,7 @@ def critic_cmd(
 def evaluate_cmd(
     config: Optional[str] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
-    policy: Optional[str] = typer.Option(
-        None, "--policy", metavar="[expert|random|fixed|DIR]",
-        help="a baseline or a policy checkpoint directory (default: newest of stage2, stage1, init)"
-    ),
+    policy: Optional[str] = PolicyOpt,
     split: Optional[str] = typer.Option(None, "--split", metavar="[seen|unseen-map|unseen-object|all|val]",
                                         help="split(s) to evaluate: all = the three test splits; val = the validation split"),
     seeds: Optional[str] = typer.Option(None, "--seeds", help="comma-separated evaluation seeds, e.g. 1,42,12345"),
@@ -384,10 +383,7 @@ def bench_policy_cmd(config: Optional[str] = ConfigOpt, set_: Optional[list[str]
 def bench_evaluate_cmd(
     config: Optional[str] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
-    policy: Optional[str] = typer.Option(
-        None, "--policy", metavar="[expert|random|fixed|DIR]",
-        help="a baseline or a policy checkpoint directory (default: newest of stage2, stage1, init)"
-    ),
+    policy: Optional[str] = PolicyOpt,
     split: str = typer.Option("seen", "--split", metavar="[seen|unseen-map|unseen-object|all|val]",
                               help="split(s) to play"),
     episodes: int = typer.Option(96, "--episodes", min=0, help="the first N episodes of each split (0: all)"),
