@@ -69,8 +69,10 @@ class ReplayAgent:
 
     def act(self, slots: list[int], observations: list[dict]) -> list[dict]:
         t = time.perf_counter()
-        acts = [next(self._plan[slot]) for slot in slots]
+        acts = [next(self._plan[slot], None) for slot in slots]
         self.seconds += time.perf_counter() - t
+        if any(a is None for a in acts):  # an episode outlived its recording: not the same episode
+            raise RuntimeError("bench evaluate: a replayed episode ran past its recorded actions")
         return acts
 
 

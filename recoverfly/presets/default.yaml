@@ -18,9 +18,10 @@ eval:
   # copies of the same task (the intervals resample tasks); four times the tasks buy what three
   # seeds cannot.
   seeds: [1]
-  # 32 slots, in lockstep: each policy call acts for twice the slots at ~1.3x the cost of 16
-  # (evaluate 1.28x on seen, issue 12); two stages were 0.77x one on 2 cores, where the policy
-  # shares the envs' cores. Each episode's result is the same either way.
+  # 32 slots, in lockstep: twice the slots share each policy call's fixed cost (evaluate on
+  # seen with 2 workers: 221-224 env steps/s, 178-192 with 16; issue 12); two stages were 0.77x
+  # one on 2 cores, where the policy shares the envs' cores. Each episode's result is the same
+  # either way.
   num_envs: 32
   pipeline_stages: 1
 bc:
