@@ -128,18 +128,18 @@ def bench_evaluate(cfg: RecoverflyConfig, agent: Agent, jobs: list[Job], turns: 
     # oversubscribed, both times swell with waiting for a core and the bound means nothing.
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     bounds = [t["env_steps"] * cores / (sum(t["env_busy_s"]) + t["agent_cpu_s"]) for t in policy_turns]
-    best = lambda turns_, key: statistics.median(t[key] for t in turns_)
+    median_of = lambda turns_, key: statistics.median(t[key] for t in turns_)
     return {
         "episodes": len(jobs),
         "env_steps": policy_turns[0]["env_steps"],
         "num_envs": min(cfg.eval.num_envs, len(jobs)),
         "workers": cfg.run.num_workers,
         "pipeline_stages": cfg.eval.pipeline_stages,
-        "policy_steps_per_s": best(policy_turns, "steps_per_s"),
-        "replay_steps_per_s": best(replay_turns, "steps_per_s"),
+        "policy_steps_per_s": median_of(policy_turns, "steps_per_s"),
+        "replay_steps_per_s": median_of(replay_turns, "steps_per_s"),
         "ratio": statistics.median(ratios),
         "ratios": ratios,
-        "policy_share": best(policy_turns, "agent_share"),
+        "policy_share": median_of(policy_turns, "agent_share"),
         "policy_cpu_per_step_ms": 1e3 * statistics.median(t["agent_cpu_s"] / t["env_steps"] for t in policy_turns),
         "overlap_bound_steps_per_s": statistics.median(bounds),
         "cores": cores,
