@@ -62,15 +62,12 @@ class ReplayAgent:
     def __init__(self, actions: dict[tuple[str, int], list[dict]]) -> None:
         self._actions = actions
         self._plan: dict[int, Any] = {}
-        self.seconds = self.cpu_seconds = 0.0
 
     def begin(self, slot: int, episode, seed: int) -> None:
         self._plan[slot] = iter(self._actions[(episode.id, seed)])
 
     def act(self, slots: list[int], observations: list[dict]) -> list[dict]:
-        t = time.perf_counter()
         acts = [next(self._plan[slot], None) for slot in slots]
-        self.seconds += time.perf_counter() - t
         if any(a is None for a in acts):  # an episode outlived its recording: not the same episode
             raise RuntimeError("bench evaluate: a replayed episode ran past its recorded actions")
         return acts
@@ -100,8 +97,7 @@ def _turn(cfg: RecoverflyConfig, agent, jobs: list[Job]) -> dict:
     seconds = time.perf_counter() - start
     steps = sum(line["steps"] for line in lines)
     return {"lines": sorted(lines, key=lambda line: (line["episode_id"], line["seed"])), "seconds": seconds,
-            "env_steps": steps, "steps_per_s": steps / seconds, "agent_share": agent.seconds / seconds,
-            "agent_cpu_s": agent.cpu_seconds, "env_busy_s": venvs[0].busy_at_close,
+            "env_steps": steps, "steps_per_s": steps / seconds, "env_busy_s": venvs[0].busy_at_close,
             "env_busy_shares": [b / seconds for b in venvs[0].busy_at_close]}
 
 
@@ -115,7 +111,9 @@ def bench_evaluate(cfg: RecoverflyConfig, agent: Agent, jobs: list[Job], turns: 
     actions = None
     for _ in range(turns):
         recorder = RecordingAgent(agent)
-        policy_turns.append(_turn(cfg, recorder, jobs))
+        turn = _turn(cfg, recorder, jobs)
+        policy_turns.append({**turn, "agent_share": recorder.seconds / turn["seconds"],
+                             "agent_cpu_s": recorder.cpu_seconds})
         actions = actions or recorder.actions
         replay_turns.append(_turn(cfg, ReplayAgent(actions), jobs))
     for turn in (*policy_turns[1:], *replay_turns):

@@ -41,8 +41,7 @@ class Reference:
                                 visual=visual if self.shared else None).log_dists
 
     def __call__(self, inputs, tokens, mask, visual=None) -> torch.Tensor:
-        with self._mode():
-            return self._dists(inputs, tokens, mask, visual)
+        return self.many([(inputs, tokens, mask, visual)])[0]
 
     def many(self, batches: Iterable[tuple]) -> list[torch.Tensor]:
         """`[ref(*batch) for batch in batches]`, switched to the reference once."""
