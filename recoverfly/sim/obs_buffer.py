@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-COMMANDS = ("reset", "step", "replay")  # the commands whose results carry observations (first element)
+COMMANDS = ("reset", "step", "replay", "advance")  # the commands whose results carry observations (first element)
 
 
 def image_layout(image_size: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:

@@ -18,6 +18,14 @@ while the caller decodes group B's actions. Which slots step together, and in wh
 depends only on the groups, never on the worker count or on timing: results stay
 deterministic and in-process == workers.
 
+Shared workers (`shared_workers`): every worker holds a share of every group instead, so it
+has group B's step queued behind A's and never waits while the caller acts. An episode that
+ends in a step of a backend with another group's step queued is not reset at once (the reset
+would wait behind that step): its reset rides on the slot's next command, and the slot sits
+out one turn. The order of work still depends on the groups alone, and each episode's result
+is the lockstep's (the sim is deterministic), but the slots' turns are not the lockstep's,
+which a rollout's fixed steps per slot would see: this is for evaluation.
+
 Each slot's env comes from `env_factory()` (default: a `UavVlnEnv` over PyBullet with the given
 scene lookup, object builder and episode rules), so the same vector runs any simulator backend.
 """
@@ -56,6 +64,9 @@ def _serve(envs: dict, cmd: str, payload: dict) -> dict:
         return {s: envs[s].reset(options={"episode": ep}) for s, ep in payload.items()}
     if cmd == "step":
         return {s: envs[s].step(a) for s, a in payload.items()}
+    if cmd == "advance":  # a step, or the reset a step's auto-reset left for later (`shared_workers`)
+        return {s: envs[s].reset(options={"episode": a}) if kind == "reset" else envs[s].step(a)
+                for s, (kind, a) in payload.items()}
     if cmd == "replay":  # reset, then re-apply the actions taken so far: the episode's state again
         return {s: _replay(envs[s], ep, actions) for s, (ep, actions) in payload.items()}
     if cmd == "trace":  # fixed action sequences, every observation along the way
@@ -157,7 +168,7 @@ class _Process:
         self.slots = slots
         self.buffer = ObsBuffer(ctx, image_size, slots)  # outlives restarts
         self._ctx, self._env_factory = ctx, env_factory
-        self._cmd = ""
+        self._cmds: list[str] = []  # the commands in flight, oldest first (their replies come in order)
         self._start()
 
     def _start(self) -> None:
@@ -169,10 +180,11 @@ class _Process:
 
     def restart(self) -> None:
         self.close(timeout=0.5)
+        self._cmds = []
         self._start()
 
     def submit(self, cmd: str, payload: dict) -> None:
-        self._cmd = cmd
+        self._cmds.append(cmd)
         try:
             self.conn.send((cmd, payload))
         except (BrokenPipeError, ConnectionError, OSError) as exc:
@@ -186,9 +198,10 @@ class _Process:
             status, out = self.conn.recv()
         except (EOFError, BrokenPipeError, ConnectionResetError, OSError) as exc:
             raise ConnectionError("worker died") from exc
+        cmd = self._cmds.pop(0)
         if status == "err":
             raise EnvWorkerError(out)
-        return self.buffer.unpack(self._cmd, out)
+        return self.buffer.unpack(cmd, out)
 
     def close(self, timeout: float = 5.0) -> None:
         if self.proc.is_alive():
@@ -243,6 +256,7 @@ class VectorEnv:
         rules: EpisodeRules = PAPER_RULES,
         env_factory: EnvFactory | None = None,
         groups: int = 1,
+        shared_workers: bool = False,
     ):
         if num_envs < 1:
             raise ValueError("num_envs must be at least 1")
@@ -265,6 +279,14 @@ class VectorEnv:
         workers = [len(w) for w in np.array_split(np.arange(max(0, num_workers)), len(self.groups))]
         ctx = mp.get_context(start_method) if num_workers > 0 else None
         self._backends = []
+        self.shared_workers = shared_workers and num_workers > 0 and len(self.groups) > 1
+        if self.shared_workers:  # every worker holds a share of every group
+            n = min(num_workers, min(len(g) for g in self.groups))
+            shares = [np.array_split(np.array(g), n) for g in self.groups]
+            for w in range(n):
+                slots = sorted(int(s) for share in shares for s in share[w])
+                self._backends.append(_Process(ctx, env_factory, slots, cfg.sim.image_size))
+            workers = []
         for group, n_workers in zip(self.groups, workers):
             if n_workers == 0:
                 self._backends.append(_InProcess(env_factory, group))
@@ -272,7 +294,9 @@ class VectorEnv:
             for share in np.array_split(np.array(group), min(n_workers, len(group))):
                 self._backends.append(_Process(ctx, env_factory, list(map(int, share)), cfg.sim.image_size))
         self._owner = {s: b for b, be in enumerate(self._backends) for s in be.slots}
-        self._inflight: list[tuple[dict[int, dict[int, Any]], dict[int, bool]]] = []  # step_async parts, oldest first
+        # step_async's parts by backend, whether each was sent, and the command, oldest first
+        self._inflight: list[tuple[dict[int, dict[int, Any]], dict[int, bool], str]] = []
+        self._deferred: dict[int, EpisodeRecord] = {}  # slots whose next episode's reset rides on their next step
 
     # -- the round trip with crash recovery -------------------------------------------------
     def _by_backend(self, payload: dict[int, Any]) -> dict[int, dict[int, Any]]:
@@ -298,13 +322,15 @@ class VectorEnv:
 
     def _receive(self, b: int, sent: bool, cmd: str, part: dict[int, Any]) -> dict[int, Any]:
         """Backend b's results of `cmd`; if it crashed, it is restarted, its active episodes are
-        replayed to where they were before `cmd`, and `cmd` is sent again."""
+        replayed to where they were before `cmd`, and `cmd` is sent again, then the backend's
+        later commands in flight (`shared_workers`), in their order: the replay put their
+        slots back to where they were before them too."""
+        be = self._backends[b]
         if sent:
             try:
-                return self._backends[b].collect()
+                return be.collect()
             except ConnectionError:
                 pass
-        be = self._backends[b]
         for _ in range(self.max_restarts):
             self.restarts += 1
             be.restart()
@@ -314,6 +340,10 @@ class VectorEnv:
                     be.submit("replay", flights)
                     be.collect()
                 be.submit(cmd, part)
+                for later_parts, later_sent, later_cmd in self._inflight:
+                    if b in later_parts:
+                        be.submit(later_cmd, later_parts[b])
+                        later_sent[b] = True
                 return be.collect()
             except ConnectionError:
                 continue
@@ -350,6 +380,7 @@ class VectorEnv:
     def reset(self) -> list[dict | None]:
         """Ask `episode_source` for every slot and reset; None for an idle slot."""
         self._check_idle("reset")
+        self._deferred = {}
         self.episodes = [self.episode_source(i) for i in range(self.num_envs)]
         self._actions = [[] for _ in range(self.num_envs)]
         results = self._run("reset", {i: ep for i, ep in enumerate(self.episodes) if ep is not None})
@@ -360,6 +391,7 @@ class VectorEnv:
         deterministic, so re-applying them reproduces the state); the other slots idle. Returns
         the slots' current observations, as `reset` does."""
         self._check_idle("restore")
+        self._deferred = {}
         self.episodes = [flights[i][0] if i in flights else None for i in range(self.num_envs)]
         self._actions = [list(flights[i][1]) if i in flights else [] for i in range(self.num_envs)]
         results = self._run("replay", dict(flights))
@@ -375,6 +407,7 @@ class VectorEnv:
         count. A worker that dies is restarted and its jobs sent again. `progress(n)` is called
         with the number of jobs each round finished. Running episodes are dropped."""
         self._check_idle("trace")
+        self._deferred = {}
         self.episodes = [None] * self.num_envs
         costs = list(costs) if costs is not None else [1.0 + len(a) for _, a in jobs]
         results: list[list[dict] | None] = [None] * len(jobs)
@@ -414,30 +447,55 @@ class VectorEnv:
         self.step_async({i: a for i, a in enumerate(actions) if self.episodes[i] is not None})
         return self.step_wait()
 
-    def step_async(self, actions: dict[int, Any]) -> None:
+    def step_async(self, actions: dict[int, Any], group: list[int] | None = None) -> None:
         """Send one step for the given slots (each running an episode, each with an action, none
-        on a backend whose last step is still in flight) without waiting; `step_wait` returns it."""
-        busy = {b for parts, _ in self._inflight for b in parts}
+        on a backend whose last step is still in flight) without waiting; `step_wait` returns it.
+
+        With `shared_workers` a backend may hold a step of each group, and the resets left for
+        later (see `step_wait`) of `group`'s slots (all, if None) ride on this command."""
+        busy = {b for parts, _, _ in self._inflight for b in parts}
+        flying = {s for parts, _, _ in self._inflight for part in parts.values() for s in part}
         for i, a in actions.items():
             if self.episodes[i] is None:
                 raise ValueError(f"slot {i} runs no episode but got an action")
             if a is None:
                 raise ValueError(f"slot {i} runs an episode but got no action")
-            if self._owner[i] in busy:
+            if i in self._deferred:
+                raise ValueError(f"slot {i} waits for its next episode's reset: it has no observation to act on")
+            if i in flying or (self._owner[i] in busy and not self.shared_workers):
                 raise ValueError(f"slot {i}'s backend has a step in flight: step_wait for it first")
-        self._inflight.append(self._send_all("step", dict(actions)))
+        if not self.shared_workers:
+            self._inflight.append((*self._send_all("step", dict(actions)), "step"))
+            return
+        payload = {i: ("step", a) for i, a in actions.items()}
+        for i in [s for s in self._deferred if group is None or s in group]:
+            payload[i] = ("reset", self._deferred.pop(i))
+        self._inflight.append((*self._send_all("advance", payload), "advance"))
+
+    def resets_pending(self, slots: list[int]) -> bool:
+        """Whether any of `slots` waits for its next episode's reset (`shared_workers`)."""
+        return any(s in self._deferred for s in slots)
 
     def step_wait(self):
         """The oldest `step_async`'s results: (obs, rewards, terminated, truncated, infos), each
         of length num_envs, filled for that step's slots only (finished slots auto-reset)."""
         if not self._inflight:
             raise RuntimeError("step_wait without a step in flight")
-        parts, sent = self._inflight.pop(0)
+        parts, sent, cmd = self._inflight.pop(0)
         out = _StepResult(self.num_envs)
         resets: dict[int, tuple[dict[int, EpisodeRecord], bool]] = {}
+        later = {b for later_parts, _, _ in self._inflight for b in later_parts}
         for b, part in parts.items():
-            pending = self._finish(self._receive(b, sent[b], "step", part), part, out)
-            if pending:
+            results = self._receive(b, sent[b], cmd, part)
+            if cmd == "advance":
+                for i in [i for i in results if part[i][0] == "reset"]:
+                    out.obs[i], info = results.pop(i)
+                    out.infos[i] = {"reset_info": info}
+                part = {i: part[i][1] for i in results}
+            pending = self._finish(results, part, out)
+            if pending and b in later:  # a step of another group is queued before a reset would be:
+                self._deferred.update(pending)  # the reset rides on the slot's next command
+            elif pending:
                 resets[b] = (pending, self._send(b, "reset", pending))
         for b, (pending, ok) in resets.items():
             for i, (o, info) in self._receive(b, ok, "reset", pending).items():
@@ -465,11 +523,11 @@ class VectorEnv:
                     env_s += time.perf_counter() - t0
                     take(inflight.pop(g), result)
                 nxt = act(g, members)
-                if nxt is None:
+                if nxt is None and not self.resets_pending(members):
                     continue
-                actions, inflight[g] = nxt
+                actions, inflight[g] = nxt if nxt is not None else ({}, None)  # None: resets only
                 t0 = time.perf_counter()
-                self.step_async(actions)
+                self.step_async(actions, members)
                 env_s += time.perf_counter() - t0
             if not inflight:
                 return env_s
