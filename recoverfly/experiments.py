@@ -20,14 +20,16 @@ from recoverfly.io import write_json
 from recoverfly.report.runs import TRAIN_SEEDS_FILE, seed_runs
 
 VARIANT_FILE = "variant.json"
+EVAL_LAYOUT_KEYS = ("num_envs", "pipeline_stages", "pipeline_workers", "threads")  # how an evaluation steps, not what
 STUDIES = "studies"
 
 
 def variant_key(cfg: RecoverflyConfig) -> str:
-    """Every setting but where and how it runs (`section_hash`; the evaluation's slots and
-    pipeline stages too: each episode's result does not depend on them), and the training seeds."""
+    """Every setting but where and how it runs (`section_hash`; the evaluation's slots, pipeline
+    stages, their workers and threads too: each episode's result does not depend on them), and
+    the training seeds."""
     sections = sorted(name for name, value in cfg.to_dict().items() if isinstance(value, dict))
-    digest = cfg.section_hash(*sections, without={"eval": ("num_envs", "pipeline_stages")})
+    digest = cfg.section_hash(*sections, without={"eval": EVAL_LAYOUT_KEYS})
     return f"{digest}-seeds-{'.'.join(map(str, cfg.run.training_seeds))}"
 
 

@@ -119,6 +119,7 @@ def test_variant_key_covers_settings_and_training_seeds_not_where_it_runs(tmp_pa
     assert variant_key(cfg.with_overrides({"run.dir": str(tmp_path), "run.threads": 1})) == key
     assert variant_key(cfg.with_overrides({"eval.pipeline_stages": 3})) == key  # results do not depend on it
     assert variant_key(cfg.with_overrides({"eval.num_envs": 7})) == key  # nor on the evaluation's slots
+    assert variant_key(cfg.with_overrides({"eval.pipeline_workers": "own", "eval.threads": 2})) == key  # nor workers
     assert variant_key(cfg.with_overrides({"ppo.pipeline_stages": 3})) != key  # the rollout's order: they do
     assert variant_key(cfg.with_overrides({"ppo.num_envs": 8})) != key
     assert variant_key(cfg.with_overrides({"ppo.policy_lr": 5e-3})) != key

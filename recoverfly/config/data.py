@@ -95,5 +95,12 @@ class EvalConfig(Section):
     pipeline_stages: int = Field(
         2, ge=1, description="slot groups stepped in alternation: one group's env step runs in its workers while "
         "the policy acts for the next; a batching choice like num_envs (each episode's result is its own)")
+    pipeline_workers: Literal["own", "shared"] = Field(
+        "own", description="with pipeline stages and env workers: each stage steps in workers of its own (RLinf's "
+        "layout), or every worker steps a share of every stage, one after the other, so the workers step while "
+        "the policy acts (`VectorEnv.shared_workers`); shared without workers is the lockstep")
+    threads: int | None = Field(
+        None, ge=1, description="torch threads of the policy while an evaluation plays; None: run.threads, or 1 "
+        "with shared workers (they fill the other cores while it acts)")
     fixed_command: tuple[float, float, float] = (2.5, 0.0, 0.0)
     start_jitter_m: float = Field(0.5, ge=0, description="each seed shifts the start by up to this")

@@ -22,7 +22,7 @@ from typing import Any
 from recoverfly.config import RecoverflyConfig
 from recoverfly.errors import UserError
 from recoverfly.eval.agents import Agent
-from recoverfly.eval.runner import Job, longest_first, run_jobs
+from recoverfly.eval.runner import Job, longest_first, play_layout, run_jobs
 from recoverfly.sim.vector import VectorEnv
 
 TARGET = 0.85  # issue 12: the policy in the loop within 15% of the env alone
@@ -127,12 +127,15 @@ def bench_evaluate(cfg: RecoverflyConfig, agent: Agent, jobs: list[Job], turns: 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     bounds = [t["env_steps"] * cores / (sum(t["env_busy_s"]) + t["agent_cpu_s"]) for t in policy_turns]
     median_of = lambda turns_, key: statistics.median(t[key] for t in turns_)
+    layout = play_layout(cfg, cfg.run.num_workers)
     return {
         "episodes": len(jobs),
         "env_steps": policy_turns[0]["env_steps"],
         "num_envs": min(cfg.eval.num_envs, len(jobs)),
         "workers": cfg.run.num_workers,
-        "pipeline_stages": cfg.eval.pipeline_stages,
+        "pipeline_stages": layout.groups,
+        "shared_workers": layout.shared,
+        "policy_threads": layout.threads or torch_threads_now(),
         "policy_steps_per_s": median_of(policy_turns, "steps_per_s"),
         "replay_steps_per_s": median_of(replay_turns, "steps_per_s"),
         "ratio": statistics.median(ratios),
@@ -147,12 +150,19 @@ def bench_evaluate(cfg: RecoverflyConfig, agent: Agent, jobs: list[Job], turns: 
     }
 
 
+def torch_threads_now() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
 def format_bench(r: dict, what: str) -> str:
     busy = lambda shares: ", ".join(f"{100 * b:.0f}%" for b in shares)
     return (
         f"policy in loop {r['policy_steps_per_s']:.0f} env steps/s ({r['episodes']} episodes of {what}, "
         f"{r['env_steps']} env steps; {r['num_envs']} env slots, {r['workers']} workers, "
-        f"{r['pipeline_stages']} pipeline stage(s))\n"
+        f"{r['pipeline_stages']} pipeline stage(s){', shared workers' if r['shared_workers'] else ''}; the policy on "
+        f"{r['policy_threads']} thread(s))\n"
         f"replayed       {r['replay_steps_per_s']:.0f} env steps/s (the same envs, states and slots; the recorded "
         f"actions, no policy)\n"
         f"policy/replay  {r['ratio']:.2f}x (pairs: {', '.join(f'{x:.2f}' for x in r['ratios'])}; target >= "
@@ -161,7 +171,9 @@ def format_bench(r: dict, what: str) -> str:
         f"per env step (all threads)\n"
         f"overlap bound  {r['overlap_bound_steps_per_s']:.0f} env steps/s = "
         f"{r['overlap_bound_steps_per_s'] / r['replay_steps_per_s']:.2f}x replayed (the envs' and the policy's "
-        f"time packed onto {r['cores']} cores, no wait)\n"
+        f"time packed onto {r['cores']} cores, no wait"
+        + ("; no bound with shared workers: the policy and the workers share the cores, and their times swell"
+           if r["shared_workers"] else "") + ")\n"
         f"env busy       {busy(r['policy_env_busy'])} with the policy, {busy(r['replay_env_busy'])} replayed "
         f"(per env backend, the wall time inside its envs)"
     )

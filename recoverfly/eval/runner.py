@@ -6,8 +6,11 @@ ends, so the caller can append it to disk and an interrupted evaluation can resu
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections import deque
+from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Callable, Iterable
 
 import numpy as np
@@ -51,6 +54,41 @@ def next_job(queue: deque[Job], scene: str | None, lookahead: int) -> Job | None
                 del queue[k]
                 return job
     return queue.popleft()
+
+
+@dataclass(frozen=True)
+class PlayLayout:
+    groups: int  # pipeline stages stepped in alternation
+    shared: bool  # every worker steps a share of every stage (`VectorEnv.shared_workers`)
+    threads: int | None  # the policy's torch threads while the jobs play (None: as they are)
+
+
+def play_layout(cfg: RecoverflyConfig, workers: int) -> PlayLayout:
+    """How an evaluation steps its slots (`eval.pipeline_stages`, `eval.pipeline_workers`,
+    `eval.threads`); no episode's result depends on it. Shared workers without workers is the
+    lockstep (in-process stages would only halve the policy's batches), and with them the
+    policy acts on one thread by default: the workers fill the other cores while it acts."""
+    e = cfg.eval
+    shared = e.pipeline_workers == "shared" and e.pipeline_stages > 1
+    groups = 1 if shared and workers == 0 else e.pipeline_stages
+    threads = e.threads or (1 if shared and workers > 0 else cfg.run.threads)
+    return PlayLayout(groups, shared and workers > 0, threads)
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """torch's intra-op threads set for the duration, then put back (an evaluation inside a
+    study must not change the threads of the training after it)."""
+    import torch
+
+    before = torch.get_num_threads()
+    if threads and threads != before:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
 
 
 def _xyz(position) -> list[float]:
@@ -138,13 +176,23 @@ def run_jobs(
 
     factory = env_factory or VectorEnv
     played = 0
-    venv = factory(cfg, num_envs=n, num_workers=cfg.run.num_workers if num_workers is None else num_workers,
-                   episode_source=source, rules=episode_rules(cfg), groups=cfg.eval.pipeline_stages)
+    workers = cfg.run.num_workers if num_workers is None else num_workers
+    layout = play_layout(cfg, workers)
+    venv = factory(cfg, num_envs=n, num_workers=workers, episode_source=source, rules=episode_rules(cfg),
+                   groups=layout.groups, **({"shared_workers": True} if layout.shared else {}))
 
-    def take(slots: list[int], flying: dict[int, list], finished: dict[int, Job | None], result) -> None:
-        """One group step's results: a result line per ended episode, the path of the others."""
+    def take(token, result) -> None:
+        """One group step's results: a result line per ended episode, the path of the others,
+        and the first observation of a slot whose reset was left for this step (token None:
+        resets only; `VectorEnv.shared_workers`)."""
         nonlocal played
+        slots, flying, finished = token if token is not None else ([], {}, {})
         step_obs, _, _, _, infos = result
+        for slot, obs in enumerate(step_obs):
+            if obs is not None and slot not in flying:
+                observations[slot] = obs
+                if watch is not None:
+                    watch(current[slot], obs, paths[slot], False)
         for slot in slots:  # a worker crash is invisible here: VectorEnv replays its episodes
             observations[slot] = step_obs[slot]
             info = infos[slot]
@@ -163,7 +211,7 @@ def run_jobs(
             if watch is not None and observations[slot] is not None:
                 watch(current[slot], observations[slot], paths[slot], False)
 
-    with venv:
+    with venv, torch_threads(layout.threads):
         observations = venv.reset()
         if watch is not None:
             for slot, obs in enumerate(observations):
@@ -179,5 +227,5 @@ def run_jobs(
             return dict(zip(slots, acts)), (slots, flying, finished)
 
         # group after group (`eval.pipeline_stages`, `VectorEnv.run_groups`)
-        venv.run_groups(act, lambda token, result: take(*token, result))
+        venv.run_groups(act, take)
     return played

@@ -23,12 +23,12 @@ class KillingVectorEnv(VectorEnv):
         super().__init__(*args, **kwargs)
         self.kill_at, self.calls = set(kill_at), 0
 
-    def step_async(self, actions):
+    def step_async(self, actions, group=None):
         self.calls += 1
         if self.calls in self.kill_at:
             self._backends[0].proc.kill()
             self._backends[0].proc.join()
-        return super().step_async(actions)
+        return super().step_async(actions, group)
 
 
 @pytest.mark.parametrize("stages, workers", [(1, 1), (2, 2)])
@@ -52,7 +52,9 @@ def test_a_worker_killed_mid_rollout_leaves_weights_and_logs_unchanged(tiny_run,
     assert json.loads((plain / "replay_pool.json").read_text()) == json.loads((killed / "replay_pool.json").read_text())
 
 
-def test_a_worker_killed_mid_evaluation_leaves_metrics_json_byte_identical(tiny_run, tmp_path, monkeypatch):
+@pytest.mark.parametrize("layout", [["run.num_workers=1", "eval.pipeline_stages=1"],
+                                    ["run.num_workers=2", "eval.pipeline_stages=2", "eval.pipeline_workers=shared"]])
+def test_a_worker_killed_mid_evaluation_leaves_metrics_json_byte_identical(tiny_run, tmp_path, monkeypatch, layout):
     from recoverfly.eval import evaluate as ev
     from recoverfly.eval import runner
 
@@ -70,7 +72,7 @@ def test_a_worker_killed_mid_evaluation_leaves_metrics_json_byte_identical(tiny_
         return real(cfg, agent, jobs, on_result, env_factory=factory, **kw)
 
     monkeypatch.setattr(ev, "run_jobs", killing)
-    killed = ev.evaluate(load_config("tiny", [*over, "run.num_workers=1"]), policy=policy, out=tmp_path / "killed",
+    killed = ev.evaluate(load_config("tiny", [*over, *layout]), policy=policy, out=tmp_path / "killed",
                          progress=False)
     assert sum(v.restarts for v in venvs) == 2
     assert (plain.out_dir / "metrics.json").read_bytes() == (killed.out_dir / "metrics.json").read_bytes()

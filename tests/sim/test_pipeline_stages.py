@@ -128,13 +128,38 @@ def test_evaluation_stages_give_each_episode_the_lockstep_result(tiny_run):
     cfg = cfg_with(tiny_run, "eval.num_envs=4")
     jobs = [(ep, seed) for ep in load_dataset(cfg).split("test-seen")[:6] for seed in (1, 42)]
 
-    def play(stages, workers):
+    class Threads(PolicyAgent):  # the torch threads the policy acted on
+        seen: set[int] = set()
+
+        def act(self, slots, observations):
+            self.seen.add(torch.get_num_threads())
+            return super().act(slots, observations)
+
+    def play(stages, workers, layout="own"):
         lines = []
-        c = cfg.with_overrides({"eval.pipeline_stages": stages})
-        run_jobs(c, PolicyAgent(c, cfg.run_dir / "init" / "policy"), jobs, lines.append, num_workers=workers)
+        c = cfg.with_overrides({"eval.pipeline_stages": stages, "eval.pipeline_workers": layout})
+        Threads.seen = set()
+        run_jobs(c, Threads(c, cfg.run_dir / "init" / "policy"), jobs, lines.append, num_workers=workers)
         return sorted(lines, key=lambda line: (line["episode_id"], line["seed"]))
 
+    torch.set_num_threads(2)
     lockstep = play(1, 0)
-    assert len(lockstep) == 12
+    assert len(lockstep) == 12 and Threads.seen == {2}
     assert play(2, 0) == lockstep
     assert play(2, 2) == lockstep
+    assert play(2, 2, "shared") == lockstep and Threads.seen == {1}  # the workers fill the other core
+    assert torch.get_num_threads() == 2  # put back after the evaluation
+    assert play(2, 0, "shared") == lockstep and Threads.seen == {2}  # no workers to share: the lockstep
+
+
+def test_play_layout():
+    from recoverfly.eval.runner import PlayLayout, play_layout
+
+    cfg = load_config("tiny", ["run.threads=2"])
+    layout = lambda workers, **o: play_layout(cfg.with_overrides({f"eval.{k}": v for k, v in o.items()}), workers)
+    assert layout(2, pipeline_stages=1, pipeline_workers="own") == PlayLayout(1, False, 2)
+    assert layout(2, pipeline_stages=2, pipeline_workers="own") == PlayLayout(2, False, 2)  # stages in workers of their own
+    assert layout(2, pipeline_stages=2, pipeline_workers="shared") == PlayLayout(2, True, 1)
+    assert layout(2, pipeline_stages=2, pipeline_workers="shared", threads=2) == PlayLayout(2, True, 2)
+    assert layout(0, pipeline_stages=2, pipeline_workers="shared") == PlayLayout(1, False, 2)
+    assert layout(2, pipeline_stages=1, pipeline_workers="shared") == PlayLayout(1, False, 2)
