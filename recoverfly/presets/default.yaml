@@ -18,12 +18,14 @@ eval:
   # copies of the same task (the intervals resample tasks); four times the tasks buy what three
   # seeds cannot.
   seeds: [1]
-  # 32 slots, in lockstep: twice the slots share each policy call's fixed cost (evaluate on
-  # seen with 2 workers: 221-224 env steps/s, 178-192 with 16; issue 12); two stages were 0.77x
-  # one on 2 cores, where the policy shares the envs' cores. Each episode's result is the same
-  # either way.
+  # 32 slots: twice the slots share each policy call's fixed cost (evaluate on seen with 2
+  # workers: 221-224 env steps/s, 178-192 with 16; issue 12). With env workers, two stages on
+  # shared workers: every worker has a step queued while the policy (one thread) acts for the
+  # other stage (236 against 210-215 env steps/s in lockstep); in-process this is the lockstep.
+  # Each episode's result is the same either way.
   num_envs: 32
-  pipeline_stages: 1
+  pipeline_stages: 2
+  pipeline_workers: shared
 bc:
   epochs: 8
   augment: true        # corrective states (the TravelUAV-DA analogue): +14 pp seen SR in our runs
