@@ -53,7 +53,9 @@ def same_policy(a, b, inputs) -> bool:
 
 
 def trained_adapter(policy, cfg):
-    """A LoRA adapter with non-zero B (as after RL), so merged != base."""
+    """A LoRA adapter with non-zero B (as after RL), so merged != base. peft draws A from the
+    global generator: seeded, so the test does not depend on what ran before it."""
+    torch.manual_seed(1)
     enable_lora(policy, cfg.policy.lora)
     g = torch.Generator().manual_seed(3)
     with torch.no_grad():
@@ -100,7 +102,9 @@ def test_rl_adapter_is_a_peft_adapter_over_the_start_policy(policy, cfg, tmp_pat
     peft = PeftModel.from_pretrained(AutoModelForCausalLM.from_pretrained(adapter_cfg["base_model_name_or_path"]),
                                      stage / "adapter").eval()
     ours = lm_logits(loaded.backbone, loaded, inputs)
-    torch.testing.assert_close(lm_logits(peft, loaded, inputs), ours, atol=1e-5, rtol=1e-5)
+    # peft adds x A B s to x W, the merged policy computes x (W + B A s): the roundings differ
+    # by ~1e-5 on these spread weights (1.03e-5 seen); the adapter itself moves them by > 1e-2
+    torch.testing.assert_close(lm_logits(peft, loaded, inputs), ours, atol=5e-5, rtol=1e-5)
     base = lm_logits(AutoModelForCausalLM.from_pretrained(start).eval(), loaded, inputs)
     assert (base - ours).abs().max() > 1e-2  # the adapter matters: the comparison can fail
     assert torch.equal(unmerged.tokens, act(loaded, inputs, greedy=True).tokens)
