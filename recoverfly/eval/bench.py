@@ -128,6 +128,8 @@ def bench_evaluate(cfg: RecoverflyConfig, agent: Agent, jobs: list[Job], turns: 
     bounds = [t["env_steps"] * cores / (sum(t["env_busy_s"]) + t["agent_cpu_s"]) for t in policy_turns]
     median_of = lambda turns_, key: statistics.median(t[key] for t in turns_)
     layout = play_layout(cfg, cfg.run.num_workers)
+    import torch
+
     return {
         "episodes": len(jobs),
         "env_steps": policy_turns[0]["env_steps"],
@@ -135,7 +137,7 @@ def bench_evaluate(cfg: RecoverflyConfig, agent: Agent, jobs: list[Job], turns: 
         "workers": cfg.run.num_workers,
         "pipeline_stages": layout.groups,
         "shared_workers": layout.shared,
-        "policy_threads": layout.threads or torch_threads_now(),
+        "policy_threads": layout.threads or torch.get_num_threads(),
         "policy_steps_per_s": median_of(policy_turns, "steps_per_s"),
         "replay_steps_per_s": median_of(replay_turns, "steps_per_s"),
         "ratio": statistics.median(ratios),
@@ -148,12 +150,6 @@ def bench_evaluate(cfg: RecoverflyConfig, agent: Agent, jobs: list[Job], turns: 
         "replay_env_busy": replay_turns[-1]["env_busy_shares"],
         "target": TARGET,
     }
-
-
-def torch_threads_now() -> int:
-    import torch
-
-    return torch.get_num_threads()
 
 
 def format_bench(r: dict, what: str) -> str:

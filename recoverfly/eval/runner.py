@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import contextlib
 import math
+import sys
 from collections import deque
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
@@ -75,20 +75,14 @@ def play_layout(cfg: RecoverflyConfig, workers: int) -> PlayLayout:
     return PlayLayout(groups, shared and workers > 0, threads)
 
 
-@contextlib.contextmanager
-def torch_threads(threads: int | None) -> Iterator[None]:
-    """torch's intra-op threads set for the duration, then put back (an evaluation inside a
-    study must not change the threads of the training after it)."""
-    import torch
+def policy_threads(threads: int | None) -> contextlib.AbstractContextManager:
+    """`torch_threads(threads)` for the play; nothing where torch was never loaded (a baseline
+    agent: no threads to set, and this command stays torch-free)."""
+    if threads is None or "torch" not in sys.modules:
+        return contextlib.nullcontext()
+    from recoverfly.policy.device import torch_threads
 
-    before = torch.get_num_threads()
-    if threads and threads != before:
-        torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        if torch.get_num_threads() != before:
-            torch.set_num_threads(before)
+    return torch_threads(threads)
 
 
 def _xyz(position) -> list[float]:
@@ -211,7 +205,7 @@ def run_jobs(
             if watch is not None and observations[slot] is not None:
                 watch(current[slot], observations[slot], paths[slot], False)
 
-    with venv, torch_threads(layout.threads):
+    with venv, policy_threads(layout.threads):
         observations = venv.reset()
         if watch is not None:
             for slot, obs in enumerate(observations):

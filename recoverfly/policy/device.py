@@ -21,6 +21,20 @@ from recoverfly.errors import ConfigError
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
+@contextlib.contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """torch's intra-op threads set for the duration (None: left as they are), then put back:
+    an evaluation inside a study must not change the threads of the training after it."""
+    before = torch.get_num_threads()
+    if threads and threads != before:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
+
+
 def torch_dtype(name: str) -> torch.dtype:
     return DTYPES[name]
 
