@@ -48,6 +48,7 @@ PRESETS = sorted(p.stem for p in (Path(__file__).parent / "presets").glob("*.yam
 ConfigOpt = typer.Option(None, "-c", "--config", metavar=f"[{'|'.join(PRESETS)}|PATH]",
                          help="preset name or YAML path (default: default)")
 SetOpt = typer.Option(None, "--set", help="override: section.key=value (repeatable)")
+SPLIT_METAVAR = "[seen|unseen-map|unseen-object|all|val]"
 PolicyOpt = typer.Option(None, "--policy", metavar="[expert|random|fixed|DIR]",
                          help="a baseline or a policy checkpoint directory (default: newest of stage2, stage1, init)")
 
@@ -238,7 +239,7 @@ def evaluate_cmd(
     config: Optional[str] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
     policy: Optional[str] = PolicyOpt,
-    split: Optional[str] = typer.Option(None, "--split", metavar="[seen|unseen-map|unseen-object|all|val]",
+    split: Optional[str] = typer.Option(None, "--split", metavar=SPLIT_METAVAR,
                                         help="split(s) to evaluate: all = the three test splits; val = the validation split"),
     seeds: Optional[str] = typer.Option(None, "--seeds", help="comma-separated evaluation seeds, e.g. 1,42,12345"),
     out: Optional[Path] = typer.Option(None, "--out", help="output directory (default RUN_DIR/eval/<policy>)"),
@@ -384,7 +385,7 @@ def bench_evaluate_cmd(
     config: Optional[str] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
     policy: Optional[str] = PolicyOpt,
-    split: str = typer.Option("seen", "--split", metavar="[seen|unseen-map|unseen-object|all|val]",
+    split: str = typer.Option("seen", "--split", metavar=SPLIT_METAVAR,
                               help="split(s) to play"),
     episodes: int = typer.Option(96, "--episodes", min=0, help="the first N episodes of each split (0: all)"),
     turns: int = typer.Option(2, "--turns", min=1, help="policy / replay turn pairs, alternated"),

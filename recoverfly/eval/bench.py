@@ -104,6 +104,8 @@ def _turn(cfg: RecoverflyConfig, agent, jobs: list[Job]) -> dict:
 def bench_evaluate(cfg: RecoverflyConfig, agent: Agent, jobs: list[Job], turns: int = 2) -> dict:
     """Alternate `turns` policy turns and `turns` replay turns over `jobs` (played as `evaluate`
     plays them: longest reference first); the rates, their ratio and where the time went."""
+    import torch
+
     if not jobs:
         raise UserError("bench evaluate: no episodes to play")
     jobs = longest_first(jobs)
@@ -128,8 +130,6 @@ def bench_evaluate(cfg: RecoverflyConfig, agent: Agent, jobs: list[Job], turns: 
     bounds = [t["env_steps"] * cores / (sum(t["env_busy_s"]) + t["agent_cpu_s"]) for t in policy_turns]
     median_of = lambda turns_, key: statistics.median(t[key] for t in turns_)
     layout = play_layout(cfg, cfg.run.num_workers)
-    import torch
-
     return {
         "episodes": len(jobs),
         "env_steps": policy_turns[0]["env_steps"],

@@ -173,7 +173,7 @@ def run_jobs(
     workers = cfg.run.num_workers if num_workers is None else num_workers
     layout = play_layout(cfg, workers)
     venv = factory(cfg, num_envs=n, num_workers=workers, episode_source=source, rules=episode_rules(cfg),
-                   groups=layout.groups, **({"shared_workers": True} if layout.shared else {}))
+                   groups=layout.groups, shared_workers=layout.shared)
 
     def take(token, result) -> None:
         """One group step's results: a result line per ended episode, the path of the others,

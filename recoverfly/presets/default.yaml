@@ -21,7 +21,7 @@ eval:
   # 32 slots: twice the slots share each policy call's fixed cost (evaluate on seen with 2
   # workers: 221-224 env steps/s, 178-192 with 16; issue 12). With env workers, two stages on
   # shared workers: every worker has a step queued while the policy (one thread) acts for the
-  # other stage (236 against 210-215 env steps/s in lockstep); in-process this is the lockstep.
+  # other stage (236 against 210-215 env steps/s in lockstep on one thread); in-process this is the lockstep.
   # Each episode's result is the same either way.
   num_envs: 32
   pipeline_stages: 2
