@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 from recoverfly.config import RecoverflyConfig
@@ -33,34 +34,46 @@ def variant_key(cfg: RecoverflyConfig) -> str:
     return f"{digest}-seeds-{'.'.join(map(str, cfg.run.training_seeds))}"
 
 
+@dataclass(frozen=True)
+class Experiment:
+    """A variant's identity, computed once: its key and its training seeds."""
+
+    key: str
+    seeds: tuple[int, ...]
+
+
+def experiment(cfg: RecoverflyConfig) -> Experiment:
+    return Experiment(variant_key(cfg), tuple(cfg.run.training_seeds))
+
+
 def _read(path: Path) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
-def _finished_here(cand: Path, key: str, seeds: list[int]) -> bool:
+def _finished_here(cand: Path, exp: Experiment) -> bool:
     """`cand` trained this experiment itself (not shared) and every training seed is done:
     `train_seeds.json` is written once all are trained and evaluated."""
     meta = _read(cand / VARIANT_FILE)
     listing = _read(cand / TRAIN_SEEDS_FILE).get("seeds", {})
-    return meta.get("key") == key and meta.get("same_as") is None and sorted(listing) == sorted(map(str, seeds))
+    return meta.get("key") == exp.key and meta.get("same_as") is None and \
+        sorted(listing) == sorted(map(str, exp.seeds))
 
 
-def same_experiment(cfg: RecoverflyConfig, run_dir: Path, root: Path) -> Path | None:
-    """A finished experiment with `cfg`'s key elsewhere in the run directory `root` (the
-    pipeline's run, or a variant of any study), else None."""
-    key, seeds = variant_key(cfg), cfg.run.training_seeds
-    if _finished_here(Path(run_dir), key, seeds):
+def same_experiment(exp: Experiment, run_dir: Path, root: Path) -> Path | None:
+    """The finished experiment `exp` elsewhere in the run directory `root` (the pipeline's
+    run, or a variant of any study), else None."""
+    if _finished_here(Path(run_dir), exp):
         return None  # it holds its own
     candidates = [root, *sorted(p for p in (root / STUDIES).glob("*/*") if p.is_dir())]
     for cand in candidates:
-        if cand.resolve() != Path(run_dir).resolve() and _finished_here(cand, key, seeds):
+        if cand.resolve() != Path(run_dir).resolve() and _finished_here(cand, exp):
             return cand
     return None
 
 
-def mark_experiment(cfg: RecoverflyConfig, run_dir: Path, same_as: Path | None) -> None:
+def mark_experiment(exp: Experiment, run_dir: Path, same_as: Path | None) -> None:
     """Write `variant.json`: the key, and the experiment this one shares (None: its own)."""
-    meta = {"key": variant_key(cfg), "same_as": None if same_as is None else os.path.relpath(same_as, run_dir)}
+    meta = {"key": exp.key, "same_as": None if same_as is None else os.path.relpath(same_as, run_dir)}
     before = _read(Path(run_dir) / VARIANT_FILE)
     if before == meta:
         return
@@ -78,8 +91,8 @@ def write_seed_listing(run_dir: Path, seeds: dict[str, Path]) -> None:
         write_json(path, listing)
 
 
-def share(cfg: RecoverflyConfig, run_dir: Path, source: Path) -> None:
+def share(exp: Experiment, run_dir: Path, source: Path) -> None:
     """Make `run_dir` read `source`'s training seeds as its own, training nothing."""
-    mark_experiment(cfg, run_dir, source)
+    mark_experiment(exp, run_dir, source)
     theirs = seed_runs(source)
-    write_seed_listing(run_dir, {str(s): theirs[str(s)] for s in cfg.run.training_seeds})
+    write_seed_listing(run_dir, {str(s): theirs[str(s)] for s in exp.seeds})

@@ -7,7 +7,9 @@ on it.
 
 from __future__ import annotations
 
+import os
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
@@ -15,23 +17,24 @@ import yaml
 from recoverfly.config import PRESETS_DIR, RecoverflyConfig
 from recoverfly.errors import ConfigError, MissingPrerequisite, UserError
 from recoverfly.io import atomic_dir, make_output_dir, output_errors, output_lock, waiting_for_locks, write_json
-from recoverfly.experiments import mark_experiment, same_experiment, share, write_seed_listing
+from recoverfly.experiments import experiment, mark_experiment, same_experiment, share, write_seed_listing
+from recoverfly.jobs import run_at_once
 
 STUDIES_DIR = PRESETS_DIR / "studies"
 BASELINES = ("expert", "random", "fixed")
 
 
-def evaluate_fresh(cfg: RecoverflyConfig, policy: str, out: Path) -> dict:
+def evaluate_fresh(cfg: RecoverflyConfig, policy: str, out: Path, progress: bool = True) -> dict:
     """Evaluate, replacing results that another config or policy left in `out`."""
     from recoverfly.eval.evaluate import evaluate
 
     try:
-        return evaluate(cfg, policy=policy, out=out).metrics
+        return evaluate(cfg, policy=policy, out=out, progress=progress).metrics
     except UserError as exc:
         if "holds results of another evaluation" not in str(exc):
             raise
         shutil.rmtree(out)
-        return evaluate(cfg, policy=policy, out=out).metrics
+        return evaluate(cfg, policy=policy, out=out, progress=progress).metrics
 
 
 def add_to_card(stage_dir: Path, metrics: dict) -> None:
@@ -42,13 +45,14 @@ def add_to_card(stage_dir: Path, metrics: dict) -> None:
     add_evaluation(resolve_checkpoint(stage_dir, "recoverfly pipeline"), metrics)
 
 
-def train_stages(cfg: RecoverflyConfig, run_dir: Path, init: Path) -> Path:
+def train_stages(cfg: RecoverflyConfig, run_dir: Path, init: Path, progress: bool = True) -> Path:
     """Stage 1 (and stage 2 unless the config is single-stage); returns the final stage dir."""
     from recoverfly.rl.trainer import train_stage
 
-    final = train_stage(cfg, 1, init=init, out=run_dir / "stage1", resume=True, restart_stale=True)
+    final = train_stage(cfg, 1, init=init, out=run_dir / "stage1", resume=True, restart_stale=True, progress=progress)
     if cfg.curriculum.stage2 is not None:
-        final = train_stage(cfg, 2, init=final, out=run_dir / "stage2", resume=True, restart_stale=True)
+        final = train_stage(cfg, 2, init=final, out=run_dir / "stage2", resume=True, restart_stale=True,
+                            progress=progress)
     return final
 
 
@@ -58,24 +62,52 @@ def seed_dir(cfg: RecoverflyConfig, run_dir: Path, seed: int) -> Path:
     return Path(run_dir) if seed == cfg.run.seed else Path(run_dir) / f"seed{seed}"
 
 
-def train_and_evaluate(cfg: RecoverflyConfig, run_dir: Path, init: Path, root: Path | None = None) -> None:
-    """Every training seed of one RL variant from the same initial policy, each trained and
-    evaluated into its own directory (skipped when up to date, resumed when interrupted);
-    `train_seeds.json` lists them for the report. When the run directory `root` (default:
-    `run_dir`, the pipeline's) already holds this experiment finished, nothing is trained:
+@dataclass(frozen=True)
+class SeedRun:
+    """One training seed of one variant: trained from `init` into `run_dir`, then evaluated."""
+
+    cfg: RecoverflyConfig  # run.seed is the training seed
+    run_dir: Path
+    init: Path
+
+
+def train_seed(job: SeedRun, progress: bool = True) -> None:
+    """Train a seed's stages and evaluate its final policy (a `run_at_once` job)."""
+    final = train_stages(job.cfg, job.run_dir, job.init, progress)
+    add_to_card(final, evaluate_fresh(job.cfg, str(final), job.run_dir / "eval" / "final", progress))
+
+
+def train_and_evaluate(variants: list[tuple[RecoverflyConfig, Path]], init: Path, root: Path, jobs: int = 1) -> None:
+    """Every training seed of every RL variant `(cfg, run_dir)` from the same initial policy,
+    each trained and evaluated into its own directory (skipped when up to date, resumed when
+    interrupted), `jobs` of them at once (`run.jobs`); `train_seeds.json` lists each variant's
+    seeds for the report. A variant whose experiment the run directory `root` already holds
+    finished, or that an earlier variant of `variants` is, trains nothing: its
     `train_seeds.json` lists that one's seeds (`recoverfly.experiments`)."""
-    source = same_experiment(cfg, run_dir, Path(root or run_dir))
-    if source is not None:
-        share(cfg, run_dir, source)
-        return
-    mark_experiment(cfg, run_dir, None)
-    seeds = cfg.run.training_seeds
-    for seed in seeds:
-        scfg = cfg if seed == cfg.run.seed else cfg.with_overrides({"run.seed": seed})
-        sdir = seed_dir(cfg, run_dir, seed)
-        final = train_stages(scfg, sdir, init)
-        add_to_card(final, evaluate_fresh(scfg, str(final), sdir / "eval" / "final"))
-    write_seed_listing(run_dir, {str(s): seed_dir(cfg, run_dir, s) for s in seeds})
+    if jobs > 1 and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise ConfigError("run.jobs > 1 under torchrun: the ranks train one run together; set run.jobs=1")
+    own: dict[str, tuple[RecoverflyConfig, Path]] = {}  # key -> the variant that trains it
+    shared = []
+    for cfg, run_dir in variants:
+        exp = experiment(cfg)
+        source = same_experiment(exp, run_dir, root)
+        if source is None and exp.key in own:
+            shared.append((exp, run_dir, own[exp.key][1]))  # shared once that one is trained
+        elif source is not None:
+            share(exp, run_dir, source)
+        else:
+            mark_experiment(exp, run_dir, None)
+            own[exp.key] = (cfg, run_dir)
+    runs = [SeedRun(cfg if seed == cfg.run.seed else cfg.with_overrides({"run.seed": seed}),
+                    seed_dir(cfg, run_dir, seed), init)
+            for cfg, run_dir in own.values() for seed in cfg.run.training_seeds]
+    labels = [f"{job.run_dir.relative_to(root) if job.run_dir.is_relative_to(root) else job.run_dir}"
+              for job in runs]
+    run_at_once(train_seed, runs, jobs, labels)
+    for cfg, run_dir in own.values():
+        write_seed_listing(run_dir, {str(s): seed_dir(cfg, run_dir, s) for s in cfg.run.training_seeds})
+    for exp, run_dir, source in shared:
+        share(exp, run_dir, source)
 
 
 def run_pipeline(cfg: RecoverflyConfig) -> Path:
@@ -89,7 +121,7 @@ def run_pipeline(cfg: RecoverflyConfig) -> Path:
         cfg.save(run_dir)
         prepare_data(cfg)
         init = pretrain(cfg, resume=True, restart_stale=True)
-        train_and_evaluate(cfg, run_dir, init)
+        train_and_evaluate([(cfg, run_dir)], init, run_dir, cfg.run.jobs)
         for name in BASELINES:
             evaluate_fresh(cfg, name, run_dir / "eval" / name)
         _start_from(_init_evaluations(run_dir), run_dir / "eval" / "init")
@@ -123,12 +155,14 @@ def _run_study(cfg: RecoverflyConfig, study: str, spec: dict, study_dir: Path) -
         prepare_data(cfg)
         init = pretrain(cfg, resume=True, restart_stale=True)
     cfg.save(study_dir)
+    variants = []
     for variant in spec["variants"]:
         vdir = study_dir / variant["name"]
         # A study's `set` holds what all its variants share (the sweep's training semantics)
         vcfg = cfg.with_overrides({**spec.get("set", {}), **variant["set"], "run.dir": str(vdir),
                                    "data.dir": str(cfg.data_dir)})
-        train_and_evaluate(vcfg, make_output_dir(vdir), init, root=cfg.run_dir)
+        variants.append((vcfg, make_output_dir(vdir)))
+    train_and_evaluate(variants, init, cfg.run_dir, cfg.run.jobs)
     # Last, so that a pipeline running alongside has usually evaluated the same policy by then.
     init_eval = study_dir / "init" / "eval" / "init"
     _start_from(_init_evaluations(cfg.run_dir), init_eval)

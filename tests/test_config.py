@@ -107,6 +107,6 @@ def test_section_hash_tracks_only_named_sections():
 
 def test_section_hash_ignores_locations_and_speed_settings():
     a = load_config("tiny")
-    b = load_config("tiny", ["run.dir=/elsewhere", "data.dir=/x", "run.threads=1", "run.num_workers=2"])
+    b = load_config("tiny", ["run.dir=/elsewhere", "data.dir=/x", "run.threads=1", "run.num_workers=2", "run.jobs=2"])
     assert a.section_hash("run", "data") == b.section_hash("run", "data")
     assert a.section_hash("run") != load_config("tiny", ["run.seed=3"]).section_hash("run")

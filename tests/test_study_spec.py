@@ -21,7 +21,8 @@ def calls(tmp_path, monkeypatch):
     seen = {"variants": [], "report": []}
     monkeypatch.setattr("recoverfly.data.prepare.prepare_data", lambda cfg: None)
     monkeypatch.setattr("recoverfly.rl.bc.pretrain", lambda cfg, **k: tmp_path / "init")
-    monkeypatch.setattr(pipeline, "train_and_evaluate", lambda cfg, d, init, **k: seen["variants"].append((d.name, cfg)))
+    monkeypatch.setattr(pipeline, "train_and_evaluate",
+                        lambda variants, init, root, jobs: seen["variants"].extend((d.name, c) for c, d in variants))
     monkeypatch.setattr(pipeline, "evaluate_fresh", lambda cfg, policy, out: {})
     monkeypatch.setattr(pipeline, "build_report", lambda cfg, kind, dirs, out: seen["report"].append(kind))
     return seen
@@ -62,14 +63,14 @@ def test_an_experiment_another_study_holds_is_shared_not_retrained(tmp_path, mon
     monkeypatch.setattr("recoverfly.rl.bc.pretrain", lambda cfg, **k: tmp_path / "init")
     trained = []
 
-    def train_stages(cfg, sdir, init):
+    def train_stages(cfg, sdir, init, progress=True):
         trained.append(Path(sdir).relative_to(cfg.run_dir.parent.parent.parent if "studies" in str(sdir) else cfg.run_dir))
         (Path(sdir) / "stage1").mkdir(parents=True, exist_ok=True)
         return Path(sdir) / "stage1"
 
     found = {}  # evaluation directory -> whether it held an evaluation before `evaluate` ran
 
-    def evaluate_fresh(cfg, policy, out):
+    def evaluate_fresh(cfg, policy, out, progress=True):
         found[Path(out).relative_to(tmp_path).as_posix()] = (Path(out) / "eval_meta.json").is_file()
         Path(out).mkdir(parents=True, exist_ok=True)
         (Path(out) / "eval_meta.json").write_text("{}")
@@ -125,3 +126,29 @@ def test_variant_key_covers_settings_and_training_seeds_not_where_it_runs(tmp_pa
     assert variant_key(cfg.with_overrides({"ppo.policy_lr": 5e-3})) != key
     assert variant_key(cfg.with_overrides({"eval.seeds": [7]})) != key
     assert variant_key(cfg.with_overrides({"run.train_seeds": [0, 5]})) != key
+
+
+def test_two_variants_of_one_study_that_are_the_same_experiment_train_once(tmp_path, monkeypatch):
+    studies = tmp_path / "studies"
+    studies.mkdir()
+    (studies / "twice.yaml").write_text(
+        "study: twice\nvariants:\n  - {name: x, set: {ppo.policy_lr: 2.0e-3}}\n  - {name: y, set: {ppo.policy_lr: 2.0e-3}}\n")
+    monkeypatch.setattr(pipeline, "STUDIES_DIR", studies)
+    monkeypatch.setattr("recoverfly.data.prepare.prepare_data", lambda cfg: None)
+    monkeypatch.setattr("recoverfly.rl.bc.pretrain", lambda cfg, **k: tmp_path / "init")
+    trained = []
+
+    def train_stages(cfg, sdir, init, progress=True):
+        trained.append(Path(sdir).name)
+        (Path(sdir) / "stage1").mkdir(parents=True, exist_ok=True)
+        return Path(sdir) / "stage1"
+
+    monkeypatch.setattr(pipeline, "train_stages", train_stages)
+    monkeypatch.setattr(pipeline, "evaluate_fresh", lambda cfg, policy, out, progress=True: {})
+    monkeypatch.setattr(pipeline, "add_to_card", lambda stage, metrics: None)
+    monkeypatch.setattr(pipeline, "build_report", lambda cfg, kind, dirs, out: None)
+    cfg = load_config("tiny", [f"run.dir={tmp_path / 'run'}", "run.train_seeds=[0,1]"])
+    study = pipeline.run_study(cfg, "twice")
+    assert trained == ["x", "seed1"]
+    assert json.loads((study / "y" / "train_seeds.json").read_text())["seeds"] == {"0": "../x", "1": "../x/seed1"}
+    assert json.loads((study / "y" / "variant.json").read_text())["same_as"] == "../x"

@@ -44,6 +44,9 @@ class RunConfig(Section):
                                "log-probs, KL and the value head stay fp32")
     threads: int | None = Field(None, ge=1, description="torch CPU threads; None keeps torch's choice")
     num_workers: int = Field(0, ge=0, description="env worker processes for evaluation and rollouts; 0 = in-process")
+    jobs: int = Field(1, ge=1, description="training runs (variant x training seed) of `study` and `pipeline` at "
+                                          "once, each in a process of its own with its own env workers; results do "
+                                          "not depend on it")
     tensorboard: bool = Field(False, description="also write training scalars for TensorBoard (needs `tensorboard`)")
 
     @field_validator("train_seeds")

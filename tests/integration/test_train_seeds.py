@@ -42,3 +42,41 @@ def test_pipeline_trains_every_seed_from_one_init_and_pools_them(tiny_run, tmp_p
     assert res.exit_code == 0, res.output
     # untouched but for the output locks (`.NAME.lock`, re-taken by every command that checks its outputs)
     assert [p for p, t in before.items() if p.stat().st_mtime_ns != t and not p.name.endswith(".lock")] == []
+
+
+def test_training_runs_at_once_give_the_same_results_as_one_after_another(tiny_run, tmp_path):
+    """`run.jobs=2`: the two training seeds train in processes of their own, side by side; every
+    weight, optimizer and RNG state, pool and evaluation is the one of the runs one after another."""
+    import torch
+
+    overrides, cfg = tiny_run
+    outputs = {}
+    for jobs in (1, 2):
+        run_dir = tmp_path / f"jobs{jobs}"
+        for part in ("data", "init"):
+            shutil.copytree(cfg.run_dir / part, run_dir / part)
+        args = ["pipeline", "-c", "tiny", "--out", str(run_dir), "--seeds", "1", "--train-seeds", "0,1"]
+        for o in [*overrides[1:], "ppo.rollout_epochs=1", "curriculum.stage2=null", "run.threads=1", f"run.jobs={jobs}"]:
+            args += ["--set", o]
+        res = runner.invoke(app, args)
+        assert res.exit_code == 0, res.output
+        out = {}
+        for sdir in (run_dir, run_dir / "seed1"):
+            stage, final = sdir / "stage1", sdir / "eval" / "final"
+            for path in [*stage.rglob("*.safetensors"), stage / "replay_pool.json", final / "metrics.json"]:
+                out[path.relative_to(run_dir)] = path.read_bytes()
+            state = torch.load(stage / "train_state.pt", weights_only=False)
+            state["extra"]["meta"].pop("init")  # where the initial policy lies: the run directory's own copy
+            out[stage.relative_to(run_dir) / "train_state"] = state
+            out[final.relative_to(run_dir) / "episodes"] = sorted((final / "episodes.jsonl").read_text().splitlines())
+        outputs[jobs] = out
+    one, two = outputs[1], outputs[2]
+    assert len(one) == 16 and one.keys() == two.keys()  # per seed: 4 safetensors, pool, metrics, state, episodes
+    for key in one:
+        if key.name == "train_state":
+            a, b = one[key], two[key]
+            assert all(torch.equal(a["weights"][k], b["weights"][k]) for k in a["weights"])
+            assert torch.equal(a["torch_rng"], b["torch_rng"]) and a["python_rng"] == b["python_rng"]
+            assert str(a["optimizer"]) == str(b["optimizer"]) and str(a["extra"]) == str(b["extra"])
+        else:
+            assert one[key] == two[key], key
