@@ -19,7 +19,7 @@ def _register_env() -> None:
     if "recoverfly/UavVln-v0" not in registry:
         # EventsConfig.max_steps's default (the paper's limit; a test checks they agree), without
         # importing the config layer here, so that `recoverfly --help` stays quick
-        register(id="recoverfly/UavVln-v0", entry_point="recoverfly.sim.gym_env:make_env", max_episode_steps=200)
+        register(id="recoverfly/UavVln-v0", entry_point="recoverfly.data.task_env:make_env", max_episode_steps=200)
 
 
 _register_env()

@@ -177,7 +177,7 @@ def _normalised(value):
 
 def _missing_episodes(d: Path, rows: list[dict]) -> list[str]:
     """Requested (episode, seed) pairs without a result, from the evaluation's config.yaml."""
-    from recoverfly.data.episodes import EVAL_SPLITS
+    from recoverfly.sim.records import EVAL_SPLITS
     from recoverfly.data.prepare import load_dataset
     from recoverfly.eval.evaluate import eval_splits
 

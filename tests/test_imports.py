@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "recoverfly"
-LEVEL = {"config": 0, "sim": 1, "data": 1, "policy": 2, "rl": 3, "eval": 4, "report": 5}  # sim and data: one level
-TOP = {"cli", "pipeline", "bench"}  # above every layer
+LEVEL = {"config": 0, "sim": 1, "data": 2, "policy": 3, "rl": 4, "eval": 5, "report": 6}  # the sim plays records, the data layer writes them
+TOP = {"cli", "pipeline", "experiments", "jobs", "bench"}  # above every layer
 
 
 def test_torch_free_commands_import_no_torch():

@@ -20,7 +20,7 @@ from typing import Sequence
 import numpy as np
 
 from recoverfly.config.sim import ActionRanges, EventsConfig, SimConfig
-from recoverfly.data.occupancy import Geometry, HeightMap, height_map
+from recoverfly.sim.occupancy import Geometry, HeightMap, height_map
 from recoverfly.sim.bins import command_grids
 from recoverfly.sim.kinematics import DronePose, kinematic_step, wrap_angle
 from recoverfly.sim.objects import world_parts

@@ -22,7 +22,8 @@ import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from recoverfly.config.data import DataConfig
-from recoverfly.data.episodes import EVAL_SPLITS, SPLITS, EpisodeRecord, Split, read_episodes, write_jsonl
+from recoverfly.sim.records import EVAL_SPLITS, SPLITS, EpisodeRecord, Split
+from recoverfly.data.episodes import read_episodes, write_jsonl
 from recoverfly.data.sampling import SceneSampler
 from recoverfly.errors import DataError, MissingPrerequisite
 from recoverfly.io import atomic_dir, make_output_dir, output_errors, output_lock, write_text

@@ -14,9 +14,9 @@ import numpy as np
 
 from recoverfly.config.data import DataConfig
 from recoverfly.config.sim import EventsConfig, SimConfig
-from recoverfly.data.episodes import EpisodeRecord, ObjectRecord, Pose, Split
+from recoverfly.sim.records import EpisodeRecord, ObjectRecord, Pose, Split
 from recoverfly.data.expert import Expert, ExpertPlan
-from recoverfly.data.occupancy import Geometry
+from recoverfly.sim.occupancy import Geometry
 from recoverfly.errors import ConfigError
 from recoverfly.sim.kinematics import wrap_angle
 from recoverfly.sim.objects import COLOURS, SIZES, build_object, world_parts

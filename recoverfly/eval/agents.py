@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 
 from recoverfly.config import RecoverflyConfig
-from recoverfly.data.episodes import EpisodeRecord
+from recoverfly.sim.records import EpisodeRecord
 from recoverfly.errors import UserError
 from recoverfly.rl.run_dir import fingerprint, newest_checkpoint, policy_name, resolve_checkpoint
 

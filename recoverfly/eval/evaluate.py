@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from recoverfly.config import RecoverflyConfig
-from recoverfly.data.episodes import EVAL_SPLITS, TEST_SPLITS
+from recoverfly.sim.records import EVAL_SPLITS, TEST_SPLITS
 from recoverfly.data.prepare import load_dataset
 from recoverfly.errors import DataError, UserError
 from recoverfly.eval.agents import BASELINES, Agent, make_agent

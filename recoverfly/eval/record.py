@@ -79,7 +79,7 @@ class EpisodeRecorder:
 
 def record_episodes(cfg: RecoverflyConfig, agent: Agent, out_dir: Path, per_split: int, fmt: str = "gif") -> list[Path]:
     """Record the first `per_split` episodes of each evaluated split (first evaluation seed)."""
-    from recoverfly.data.episodes import EVAL_SPLITS
+    from recoverfly.sim.records import EVAL_SPLITS
     from recoverfly.data.prepare import load_dataset
     from recoverfly.eval.evaluate import eval_splits
 

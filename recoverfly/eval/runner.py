@@ -16,7 +16,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from recoverfly.config import RecoverflyConfig
-from recoverfly.data.episodes import EpisodeRecord, Pose
+from recoverfly.sim.records import EpisodeRecord, Pose
 from recoverfly.eval.agents import Agent
 from recoverfly.sim.events import EpisodeRules
 from recoverfly.sim.vector import VectorEnv

@@ -461,7 +461,8 @@ def learning_curves(run_dir: Path, fig_dir: Path, section: Section) -> None:
 
 def _targets(run_dir: Path) -> dict[str, tuple[float, float]]:
     """Episode id -> target (x, y) from the run's test split files, where present."""
-    from recoverfly.data.episodes import EVAL_SPLITS, read_episodes
+    from recoverfly.sim.records import EVAL_SPLITS
+    from recoverfly.data.episodes import read_episodes
 
     out = {}
     for split_file in EVAL_SPLITS.values():

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from recoverfly.config import RecoverflyConfig
-from recoverfly.data.episodes import Pose
+from recoverfly.sim.records import Pose
 from recoverfly.data.prepare import load_dataset
 from recoverfly.errors import UserError
 from recoverfly.io import make_output_dir, output_lock

@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 from recoverfly.config import RecoverflyConfig
-from recoverfly.data.episodes import EVAL_SPLITS
+from recoverfly.sim.records import EVAL_SPLITS
 from recoverfly.data.prepare import load_dataset
 from recoverfly.errors import UserError
 from recoverfly.policy.checkpoint import load_policy

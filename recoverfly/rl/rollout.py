@@ -27,7 +27,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from recoverfly.data.episodes import EpisodeRecord
+from recoverfly.sim.records import EpisodeRecord
 from recoverfly.rl.buffer import RolloutBuffer
 
 POLICY_KEYS = ("front_rgb", "down_rgb", "prompt")

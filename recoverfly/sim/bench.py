@@ -32,7 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from recoverfly.config import RecoverflyConfig
-from recoverfly.data.episodes import EpisodeRecord
+from recoverfly.sim.records import EpisodeRecord
 from recoverfly.sim.env import UavVlnEnv
 from recoverfly.sim.testing import city_episodes, fixture_object, fixture_scene
 from recoverfly.sim.vector import EnvFactory, VectorEnv

@@ -18,7 +18,7 @@ import numpy as np
 from gymnasium import spaces
 
 from recoverfly.config import RecoverflyConfig
-from recoverfly.data.episodes import EpisodeRecord, ObjectRecord
+from recoverfly.sim.records import EpisodeRecord, ObjectRecord
 from recoverfly.sim.backend import BackendFactory, SimBackend
 from recoverfly.sim.events import PAPER_RULES, EpisodeRules, EventTracker, depth_too_close
 from recoverfly.sim.kinematics import DronePose, kinematic_step
@@ -29,7 +29,7 @@ from recoverfly.sim.scene import get_scene
 from recoverfly.sim.scene_spec import ObjectSpec, SceneSpec
 from recoverfly.sim.world import World
 
-ENV_ID = "recoverfly/UavVln-v0"  # registered by `import recoverfly` (recoverfly/__init__.py, sim/gym_env.py)
+ENV_ID = "recoverfly/UavVln-v0"  # registered by `import recoverfly` (recoverfly/__init__.py, data/task_env.py)
 
 SceneLookup = Callable[[str, Any], SceneSpec]
 ObjectBuilder = Callable[[ObjectRecord], ObjectSpec]

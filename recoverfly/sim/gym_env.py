@@ -1,13 +1,11 @@
-"""`gym.make("recoverfly/UavVln-v0", config="tiny", split="train")`: the env as gymnasium users
-expect it (registered by `import recoverfly`).
+"""`TaskEnv`: the env as gymnasium users expect it, over a list of tasks.
 
-`TaskEnv` is a `UavVlnEnv` that draws its own task at each reset: an episode of the prepared
-dataset's split or, when no dataset is prepared, of a built-in synthetic city
-(`sim.testing.city_episodes`, a 10 x 10 grid of buildings). The draw uses the env's
+`TaskEnv` is a `UavVlnEnv` that draws its own task at each reset. The draw uses the env's
 `np_random`, so `reset(seed=...)` decides the task; `options={"episode": EpisodeRecord}` still
 picks one. It keeps the flown path (`env.unwrapped.trajectory`: the start, then one position
-per step) and renders `rgb_array` frames: the
-front camera beside a top-down map of the flight (`sim.frames`).
+per step) and renders `rgb_array` frames: the front camera beside a top-down map of the flight
+(`sim.frames`). `gym.make("recoverfly/UavVln-v0", ...)` gives one over a dataset split
+(`data/task_env.py`).
 """
 
 from __future__ import annotations
@@ -17,45 +15,11 @@ from typing import Any
 import numpy as np
 
 from recoverfly.config import RecoverflyConfig
-from recoverfly.data.episodes import EVAL_SPLITS, SPLITS, EpisodeRecord
-from recoverfly.errors import ConfigError, MissingPrerequisite
+from recoverfly.errors import ConfigError
 from recoverfly.sim.env import UavVlnEnv
+from recoverfly.sim.records import EpisodeRecord
 
-SYNTHETIC_TASKS = 64
 RENDER_SIZE = 256
-
-
-def resolve_config(config: str | RecoverflyConfig | None, overrides: dict | list | None = None) -> RecoverflyConfig:
-    """A config object as is, or a preset name / YAML path (default: the `default` preset); then overrides."""
-    from recoverfly.config import load_config, parse_overrides
-
-    cfg = config if isinstance(config, RecoverflyConfig) else load_config(config)
-    if overrides:
-        cfg = cfg.with_overrides(overrides if isinstance(overrides, dict) else parse_overrides(list(overrides)))
-    return cfg
-
-
-def dataset_split(split: str) -> str:
-    """'train', an evaluation split name ('seen', ...) or a dataset file name ('test-seen', ...)."""
-    if split in SPLITS:
-        return split
-    if split in EVAL_SPLITS:
-        return EVAL_SPLITS[split]
-    raise ConfigError(f"split {split!r}: allowed are train, {', '.join(EVAL_SPLITS)} (or {', '.join(SPLITS[1:])})")
-
-
-def task_source(cfg: RecoverflyConfig, split: str) -> tuple[list[EpisodeRecord], dict[str, Any]]:
-    """(episodes, UavVlnEnv keyword arguments): the prepared dataset's split, or the synthetic city."""
-    from recoverfly.data.prepare import load_dataset
-
-    name = dataset_split(split)
-    try:
-        return list(load_dataset(cfg).split(name)), {}
-    except MissingPrerequisite:  # nothing prepared (a stale or damaged dataset is still an error)
-        from recoverfly.sim.testing import city_episodes, fixture_object, fixture_scene
-
-        return city_episodes(SYNTHETIC_TASKS, seed=cfg.run.seed), {"scene_lookup": fixture_scene,
-                                                                   "object_builder": fixture_object}
 
 
 class TaskEnv(UavVlnEnv):
@@ -103,18 +67,3 @@ class TaskEnv(UavVlnEnv):
         return episode_frame(self._front, self.world.scene, self.trajectory, ep.target.position,
                              [d.position for d in ep.distractors], ep.reference_path, self.pose.yaw,
                              self.cfg.events.success_radius, self.render_size)
-
-
-def make_env(config: str | RecoverflyConfig | None = None, split: str = "train", render_mode: str | None = None,
-             overrides: dict | list | None = None, cfg: RecoverflyConfig | None = None,
-             tasks: list[EpisodeRecord] | None = None, **env_kwargs: Any) -> TaskEnv:
-    """The registered entry point: `config` a preset name, a YAML path or a RecoverflyConfig
-    (`cfg=` is the same), `overrides` dotted keys; tasks from `split` unless given."""
-    cfg = resolve_config(cfg if cfg is not None else config, overrides)
-    if tasks is None:
-        if env_kwargs.get("default_episode") is not None:
-            tasks = []
-        else:
-            tasks, source_kwargs = task_source(cfg, split)
-            env_kwargs = {**source_kwargs, **env_kwargs}
-    return TaskEnv(cfg, tasks, render_mode=render_mode, **env_kwargs)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-from recoverfly.data.episodes import ObjectRecord
+from recoverfly.sim.records import ObjectRecord
 from recoverfly.sim.scene_spec import RGBA, Box, Cylinder, ObjectSpec, Primitive, Sphere
 
 TRAIN_CATEGORIES: tuple[str, ...] = ("car", "truck", "bus", "van", "person", "bench", "tent", "bicycle")

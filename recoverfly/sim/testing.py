@@ -17,8 +17,8 @@ import time
 import numpy as np
 
 from recoverfly.config.sim import SimConfig
-from recoverfly.data.episodes import EpisodeRecord, ObjectRecord, Pose
-from recoverfly.data.occupancy import Geometry
+from recoverfly.sim.records import EpisodeRecord, ObjectRecord, Pose
+from recoverfly.sim.occupancy import Geometry
 from recoverfly.sim.backend import outside_limits
 from recoverfly.sim.kinematics import DronePose
 from recoverfly.sim.objects import world_parts
@@ -108,7 +108,7 @@ def city_episodes(n: int, seed: int = 0) -> list[EpisodeRecord]:
 
 class GeometryBackend:
     """A simulator backend (`sim/backend.py`) without PyBullet: collisions from the expert's
-    conservative numpy geometry (`data/occupancy.py`), flat images (ground colour, sky above
+    conservative numpy geometry (`sim/occupancy.py`), flat images (ground colour, sky above
     the horizon) and a depth image at the far plane. For tests: it flies the same kinematics,
     events and reward as the PyBullet world, and counts its calls. `render_s` makes each render
     (and each `bare_render`, the benchmark's reference) busy-wait that long: a known cost."""

@@ -41,7 +41,7 @@ from typing import Any, Callable
 import numpy as np
 
 from recoverfly.config import RecoverflyConfig
-from recoverfly.data.episodes import EpisodeRecord
+from recoverfly.sim.records import EpisodeRecord
 from recoverfly.sim.events import PAPER_RULES, EpisodeRules
 from recoverfly.sim.env import UavVlnEnv
 from recoverfly.sim.obs_buffer import ObsBuffer

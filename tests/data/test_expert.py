@@ -10,7 +10,7 @@ from recoverfly.config.sim import EventsConfig, SimConfig
 from recoverfly.data.expert import LAND, Expert, simulate
 from recoverfly.sim.bins import BinGrid
 from recoverfly.sim.kinematics import wrap_angle
-from recoverfly.data.occupancy import Geometry, height_map
+from recoverfly.sim.occupancy import Geometry, height_map
 from recoverfly.data.sampling import SceneSampler
 from recoverfly.sim.objects import TRAIN_CATEGORIES, build_object, world_parts
 from recoverfly.sim.scene import get_scene

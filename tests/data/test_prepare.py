@@ -8,7 +8,7 @@ import pytest
 
 from recoverfly.config import load_config
 from recoverfly.data import prepare as prep
-from recoverfly.data.episodes import SPLITS
+from recoverfly.sim.records import SPLITS
 from recoverfly.data.prepare import generate_split, load_dataset, prepare_data, split_counts
 from recoverfly.errors import DataError, MissingPrerequisite
 from recoverfly.sim.objects import TRAIN_CATEGORIES, UNSEEN_CATEGORIES

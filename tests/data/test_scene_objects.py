@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from recoverfly.config.data import DataConfig
-from recoverfly.data.episodes import ObjectRecord
+from recoverfly.sim.records import ObjectRecord
 from recoverfly.sim.objects import (COLOURS, SIZES, TRAIN_CATEGORIES, UNSEEN_CATEGORIES, build_object,
                                     object_extent, world_parts)
 from recoverfly.sim.scene import MAX_BUILDINGS, MAX_THIN, _build, get_scene, scene_catalogue

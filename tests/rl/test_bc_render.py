@@ -13,7 +13,7 @@ from recoverfly.config import load_config
 def _sequential(cfg, episodes, grammar, pad_id, rng):
     """The renderer before the workers: one env replays the expert, a second renders the
     perturbed starts, `rng` drawn state by state (the published init was made this way)."""
-    from recoverfly.data.episodes import Pose
+    from recoverfly.sim.records import Pose
     from recoverfly.rl.bc import _recovery_command
     from recoverfly.rl.rollout import policy_obs
     from recoverfly.sim.env import UavVlnEnv

@@ -5,7 +5,7 @@ import math
 import pytest
 
 from recoverfly.config.sim import SimConfig
-from recoverfly.data.episodes import ObjectRecord
+from recoverfly.sim.records import ObjectRecord
 from recoverfly.sim.kinematics import DronePose, kinematic_step, wrap_angle
 from recoverfly.sim.world import World
 from recoverfly.sim.testing import fixture_object, fixture_scene

@@ -1,4 +1,5 @@
-"""Numpy geometry of a scene for the expert: conservative swept-sphere tests and a height map.
+"""Numpy geometry of a scene: conservative swept-sphere tests and a height map (for the expert's
+planner in `data/expert.py`, and the analytic backend of `sim/testing.py`).
 
 The drone is a sphere of radius r swept along straight segments. Every test here is
 conservative (it may report a hit that PyBullet's exact capsule query would not, never the
