@@ -77,9 +77,17 @@ def _save_lm(backbone, directory: Path) -> None:
 
 
 def _save_adapter(policy: VlaPolicy, directory: Path, base: Path | str) -> None:
+    """peft's adapter directory. peft writes `target_modules` (a set) in the process's string
+    hash order; sorted, the same adapter gives the same file in every process."""
     peft_cfg = policy.peft_model.peft_config["default"]
     peft_cfg.base_model_name_or_path = str(base)
     policy.peft_model.save_pretrained(str(directory), selected_adapters=["default"], save_embedding_layers=False)
+    path = directory / "adapter_config.json"
+    data = json.loads(path.read_text())
+    for key in ("target_modules", "exclude_modules"):
+        if isinstance(data.get(key), list):
+            data[key] = sorted(data[key])
+    path.write_text(json.dumps(data, indent=2, sort_keys=True))  # as peft writes it
 
 
 def save_policy(policy: VlaPolicy, directory: str | Path, extra: dict[str, Any] | None = None,

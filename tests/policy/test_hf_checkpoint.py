@@ -86,6 +86,8 @@ def test_rl_adapter_is_a_peft_adapter_over_the_start_policy(policy, cfg, tmp_pat
     assert not policy.has_adapter  # merged in memory, as merge_lora: stage 2 starts from this policy
     adapter_cfg = json.loads((stage / "adapter" / "adapter_config.json").read_text())
     assert adapter_cfg["base_model_name_or_path"] == str(start.resolve()) and adapter_cfg["r"] == cfg.policy.lora.r
+    targets = adapter_cfg["target_modules"]  # peft's set, written in one order whatever the process's hash seed
+    assert targets == sorted(targets) and set(targets) == set(cfg.policy.lora.target_modules)
     assert (stage / "adapter" / "adapter_model.safetensors").is_file()
 
     old = save_format1(policy, tmp_path / "format1")  # the merged policy as recoverfly saved it before
