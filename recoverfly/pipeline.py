@@ -91,19 +91,17 @@ def train_and_evaluate(variants: list[tuple[RecoverflyConfig, Path]], init: Path
     for cfg, run_dir in variants:
         exp = experiment(cfg)
         source = same_experiment(exp, run_dir, root)
-        if source is None and exp.key in own:
-            shared.append((exp, run_dir, own[exp.key][1]))  # shared once that one is trained
-        elif source is not None:
+        if source is not None:
             share(exp, run_dir, source)
+        elif exp.key in own:
+            shared.append((exp, run_dir, own[exp.key][1]))  # shared once that one is trained
         else:
             mark_experiment(exp, run_dir, None)
             own[exp.key] = (cfg, run_dir)
     runs = [SeedRun(cfg if seed == cfg.run.seed else cfg.with_overrides({"run.seed": seed}),
                     seed_dir(cfg, run_dir, seed), init)
             for cfg, run_dir in own.values() for seed in cfg.run.training_seeds]
-    labels = [f"{job.run_dir.relative_to(root) if job.run_dir.is_relative_to(root) else job.run_dir}"
-              for job in runs]
-    run_at_once(train_seed, runs, jobs, labels)
+    run_at_once(train_seed, runs, jobs, [os.path.relpath(job.run_dir, root) for job in runs])
     for cfg, run_dir in own.values():
         write_seed_listing(run_dir, {str(s): seed_dir(cfg, run_dir, s) for s in cfg.run.training_seeds})
     for exp, run_dir, source in shared:

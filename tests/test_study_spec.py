@@ -152,3 +152,11 @@ def test_two_variants_of_one_study_that_are_the_same_experiment_train_once(tmp_p
     assert trained == ["x", "seed1"]
     assert json.loads((study / "y" / "train_seeds.json").read_text())["seeds"] == {"0": "../x", "1": "../x/seed1"}
     assert json.loads((study / "y" / "variant.json").read_text())["same_as"] == "../x"
+
+
+def test_runs_at_once_under_torchrun_are_refused(tmp_path, monkeypatch):
+    from recoverfly.errors import ConfigError
+
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    with pytest.raises(ConfigError, match="run.jobs > 1 under torchrun"):
+        pipeline.train_and_evaluate([], tmp_path / "init", tmp_path, jobs=2)

@@ -168,7 +168,7 @@ def _train_stage(cfg: RecoverflyConfig, stage: int, init: Path | None, out: Path
     start, meta = _stage_start(cfg, stage, init, out, restart_stale, must_resume)
     if start is None:  # finished before, with this config and start policy
         return out
-    run = StageRun(cfg, stage, start, meta, out, venv_factory)
+    run = StageRun(cfg, stage, start, meta, out, venv_factory, report_memory=progress)
     try:  # the envs (and their worker processes) close however the stage ends
         resumed_at = run.resume(resume)  # the next epoch of an interrupted run; None: a fresh start
         if resumed_at is None:
@@ -223,10 +223,13 @@ class StageRun:
     """What one stage's epochs share (policy, optimiser loop, failure pool, task source,
     collector, generators) and the steps of an epoch, each its own method."""
 
-    def __init__(self, cfg: RecoverflyConfig, stage: int, start: Path, meta: dict, out: Path, venv_factory) -> None:
+    def __init__(self, cfg: RecoverflyConfig, stage: int, start: Path, meta: dict, out: Path, venv_factory,
+                 report_memory: bool = True) -> None:
         """Set up in the order that fixes the random streams (weights, LoRA init, each rank's
-        rollouts), so that a seed gives the same stage in-process, in workers and resumed."""
+        rollouts), so that a seed gives the same stage in-process, in workers and resumed.
+        `report_memory`: the memory line on stderr (off with the progress bars: a `run.jobs` run)."""
         self.cfg, self.stage, self.start, self.meta, self.out = cfg, stage, start, meta, out
+        self.report_memory = report_memory
         self.dist = init_distributed(cfg.run.device)
         configure_torch(cfg.run.threads)
         out.mkdir(parents=True, exist_ok=True)
@@ -244,7 +247,7 @@ class StageRun:
         cfg, dist = self.cfg, self.dist
         self.policy = policy = load_policy(self.start, cfg, device=dist.device)
         prepare_finetune(policy, cfg)
-        if dist.is_main:
+        if dist.is_main and self.report_memory:
             print_memory_report(policy, dist.device)
         self.reference = Reference(policy, cfg)
         schedule_steps = cfg.ppo.rollout_epochs if cfg.ppo.lr_schedule_unit == "epoch" else planned_optimizer_steps(cfg)
