@@ -10,17 +10,26 @@ from recoverfly import pipeline
 from recoverfly.config import load_config
 
 
-@pytest.fixture
-def calls(tmp_path, monkeypatch):
+
+def fake_studies(tmp_path, monkeypatch, **specs: str) -> Path:
+    """Study files `name: yaml` in a directory of their own; the dataset and the initial
+    policy taken as made."""
     studies = tmp_path / "studies"
     studies.mkdir()
-    (studies / "mine.yaml").write_text(
-        "study: mine\nkind: sweep\nset: {ppo.policy_lr: 1.0e-3, ppo.global_batch: 16}\nvariants:\n"
-        "  - {name: a, set: {}}\n  - {name: b, label: B, set: {ppo.policy_lr: 2.0e-3}}\n")
+    for name, text in specs.items():
+        (studies / f"{name}.yaml").write_text(text)
     monkeypatch.setattr(pipeline, "STUDIES_DIR", studies)
-    seen = {"variants": [], "report": []}
     monkeypatch.setattr("recoverfly.data.prepare.prepare_data", lambda cfg: None)
     monkeypatch.setattr("recoverfly.rl.bc.pretrain", lambda cfg, **k: tmp_path / "init")
+    return studies
+
+
+@pytest.fixture
+def calls(tmp_path, monkeypatch):
+    fake_studies(tmp_path, monkeypatch, mine=(
+        "study: mine\nkind: sweep\nset: {ppo.policy_lr: 1.0e-3, ppo.global_batch: 16}\nvariants:\n"
+        "  - {name: a, set: {}}\n  - {name: b, label: B, set: {ppo.policy_lr: 2.0e-3}}\n"))
+    seen = {"variants": [], "report": []}
     monkeypatch.setattr(pipeline, "train_and_evaluate",
                         lambda variants, init, root, jobs: seen["variants"].extend((d.name, c) for c, d in variants))
     monkeypatch.setattr(pipeline, "evaluate_fresh", lambda cfg, policy, out: {})
@@ -52,15 +61,10 @@ def test_the_val_sweep_study_is_valid_for_default():
 def test_an_experiment_another_study_holds_is_shared_not_retrained(tmp_path, monkeypatch):
     """The ablations' ID 1 is the ppo study's token-level PPO: the second study trains nothing
     and lists the first one's seed directories; the pipeline shares a study's RecoverFly."""
-    studies = tmp_path / "studies"
-    studies.mkdir()
-    (studies / "first.yaml").write_text("study: first\nvariants:\n  - {name: a, set: {ppo.policy_lr: 2.0e-3}}\n")
-    (studies / "second.yaml").write_text(
-        "study: second\nvariants:\n  - {name: same, set: {ppo.policy_lr: 2.0e-3}}\n"
-        "  - {name: new, set: {ppo.policy_lr: 3.0e-3}}\n")
-    monkeypatch.setattr(pipeline, "STUDIES_DIR", studies)
-    monkeypatch.setattr("recoverfly.data.prepare.prepare_data", lambda cfg: None)
-    monkeypatch.setattr("recoverfly.rl.bc.pretrain", lambda cfg, **k: tmp_path / "init")
+    studies = fake_studies(
+        tmp_path, monkeypatch, first="study: first\nvariants:\n  - {name: a, set: {ppo.policy_lr: 2.0e-3}}\n",
+        second=("study: second\nvariants:\n  - {name: same, set: {ppo.policy_lr: 2.0e-3}}\n"
+                "  - {name: new, set: {ppo.policy_lr: 3.0e-3}}\n"))
     trained = []
 
     def train_stages(cfg, sdir, init, progress=True):
@@ -129,13 +133,8 @@ def test_variant_key_covers_settings_and_training_seeds_not_where_it_runs(tmp_pa
 
 
 def test_two_variants_of_one_study_that_are_the_same_experiment_train_once(tmp_path, monkeypatch):
-    studies = tmp_path / "studies"
-    studies.mkdir()
-    (studies / "twice.yaml").write_text(
-        "study: twice\nvariants:\n  - {name: x, set: {ppo.policy_lr: 2.0e-3}}\n  - {name: y, set: {ppo.policy_lr: 2.0e-3}}\n")
-    monkeypatch.setattr(pipeline, "STUDIES_DIR", studies)
-    monkeypatch.setattr("recoverfly.data.prepare.prepare_data", lambda cfg: None)
-    monkeypatch.setattr("recoverfly.rl.bc.pretrain", lambda cfg, **k: tmp_path / "init")
+    fake_studies(tmp_path, monkeypatch, twice=(
+        "study: twice\nvariants:\n  - {name: x, set: {ppo.policy_lr: 2.0e-3}}\n  - {name: y, set: {ppo.policy_lr: 2.0e-3}}\n"))
     trained = []
 
     def train_stages(cfg, sdir, init, progress=True):

@@ -87,7 +87,7 @@ def _save_adapter(policy: VlaPolicy, directory: Path, base: Path | str) -> None:
     for key in ("target_modules", "exclude_modules"):
         if isinstance(data.get(key), list):
             data[key] = sorted(data[key])
-    path.write_text(json.dumps(data, indent=2, sort_keys=True))  # as peft writes it
+    _write_json(path, data)
 
 
 def save_policy(policy: VlaPolicy, directory: str | Path, extra: dict[str, Any] | None = None,
