@@ -1,6 +1,7 @@
 """`run_at_once` (`run.jobs`): runs in processes of their own, errors back in the caller."""
 
 import os
+import time
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,10 @@ def write_pid(item: tuple[Path, str], progress: bool) -> None:
     directory, name = item
     if name == "bad":
         raise ConfigError("item bad: not allowed")
+    if name == "die":
+        os._exit(3)
+    if name == "slow":
+        time.sleep(1.0)
     (directory / name).write_text(f"{os.getpid()} {progress}")
 
 
@@ -28,10 +33,18 @@ def test_more_jobs_run_in_processes_of_their_own_without_bars(tmp_path):
     ran = {p.name: p.read_text().split() for p in tmp_path.iterdir()}
     assert sorted(ran) == names
     pids = {pid for pid, _ in ran.values()}
-    assert str(os.getpid()) not in pids and 1 <= len(pids) <= 2
+    assert str(os.getpid()) not in pids and len(pids) == 3  # a fresh process per run
     assert {bars for _, bars in ran.values()} == {"False"}
 
 
-def test_an_error_in_a_job_is_raised_here_as_it_was(tmp_path):
+def test_after_an_error_no_run_starts_the_runs_going_finish_and_it_is_raised_here(tmp_path):
+    names = ["bad", "slow", "b", "c"]
     with pytest.raises(ConfigError, match="item bad: not allowed"):
-        run_at_once(write_pid, [(tmp_path, "bad"), (tmp_path, "a")], 2, ["bad", "a"])
+        run_at_once(write_pid, [(tmp_path, n) for n in names], 2, names)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["slow"]
+
+
+def test_a_run_whose_process_dies_is_named(tmp_path):
+    with pytest.raises(RuntimeError, match="the process of die ended abruptly [(]exit code 3"):
+        run_at_once(write_pid, [(tmp_path, "a"), (tmp_path, "die")], 2, ["a", "die"])
+    assert (tmp_path / "a").is_file()
