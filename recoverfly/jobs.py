@@ -59,14 +59,15 @@ def run_at_once(run: Callable[..., None], items: Sequence[Any], jobs: int, label
                 for receive in wait(list(running)):  # an answer, or the end of a process that died
                     proc, label = running.pop(receive)
                     try:
-                        result = receive.recv()
+                        result = receive.recv()  # before the join: a long answer would wait on the pipe
                     except EOFError:  # it died before it could answer
-                        proc.join()
+                        result = EOFError
+                    proc.join()
+                    receive.close()
+                    if result is EOFError:
                         result = RuntimeError(
                             f"{what}: the process of {label} ended abruptly (exit code {proc.exitcode}: killed, or "
                             "out of memory?); re-run the same command: finished runs are kept, the others resume")
-                    proc.join()
-                    receive.close()
                     if result is None:
                         bars.advance(task, info=label)
                     elif error is None:

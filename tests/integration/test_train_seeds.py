@@ -12,16 +12,23 @@ from recoverfly.cli import app
 runner = CliRunner()
 
 
-def test_pipeline_trains_every_seed_from_one_init_and_pools_them(tiny_run, tmp_path):
+def two_seed_pipeline(tiny_run, run_dir, *extra: str) -> list[str]:
+    """`pipeline --train-seeds 0,1` (one stage, one rollout epoch) into `run_dir`, from the tiny
+    run's dataset and initial policy; returns its arguments."""
     overrides, cfg = tiny_run
-    run_dir = tmp_path / "run"
     for part in ("data", "init"):  # the shared dataset and initial policy, already made
         shutil.copytree(cfg.run_dir / part, run_dir / part)
     args = ["pipeline", "-c", "tiny", "--out", str(run_dir), "--seeds", "1", "--train-seeds", "0,1"]
-    for o in [*overrides[1:], "ppo.rollout_epochs=1", "curriculum.stage2=null"]:
+    for o in [*overrides[1:], "ppo.rollout_epochs=1", "curriculum.stage2=null", *extra]:
         args += ["--set", o]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
+    return args
+
+
+def test_pipeline_trains_every_seed_from_one_init_and_pools_them(tiny_run, tmp_path):
+    run_dir = tmp_path / "run"
+    args = two_seed_pipeline(tiny_run, run_dir)
     # seed 0 (= run.seed) keeps the single-seed paths, seed 1 has its own directory
     assert json.loads((run_dir / "train_seeds.json").read_text()) == {"seeds": {"0": ".", "1": "seed1"}}
     for sdir in (run_dir, run_dir / "seed1"):
@@ -49,17 +56,10 @@ def test_training_runs_at_once_give_the_same_results_as_one_after_another(tiny_r
     weight, optimizer and RNG state, pool and evaluation is the one of the runs one after another."""
     import torch
 
-    overrides, cfg = tiny_run
     outputs = {}
     for jobs in (1, 2):
         run_dir = tmp_path / f"jobs{jobs}"
-        for part in ("data", "init"):
-            shutil.copytree(cfg.run_dir / part, run_dir / part)
-        args = ["pipeline", "-c", "tiny", "--out", str(run_dir), "--seeds", "1", "--train-seeds", "0,1"]
-        for o in [*overrides[1:], "ppo.rollout_epochs=1", "curriculum.stage2=null", "run.threads=1", f"run.jobs={jobs}"]:
-            args += ["--set", o]
-        res = runner.invoke(app, args)
-        assert res.exit_code == 0, res.output
+        two_seed_pipeline(tiny_run, run_dir, "run.threads=1", f"run.jobs={jobs}")
         out = {}
         for sdir in (run_dir, run_dir / "seed1"):
             stage, final = sdir / "stage1", sdir / "eval" / "final"
