@@ -125,12 +125,13 @@ class PolicyAgent:
             self._generators[slot] = torch.Generator().manual_seed(int(key))
 
     def act(self, slots: list[int], observations: list[dict]) -> list[dict]:
-        from recoverfly.policy.decode import act
+        from recoverfly.policy.decode import act_inference
         from recoverfly.policy.inputs import build_inputs
 
         inputs = build_inputs(self._policy, observations)
         generators = None if self._greedy else [self._generators[s] for s in slots]
-        out = act(self._policy, inputs, greedy=self._greedy, temperature=self._temperature, generator=generators)
+        out = act_inference(self._policy, inputs, greedy=self._greedy, temperature=self._temperature,
+                            generator=generators)
         return out.actions
 
 

@@ -178,10 +178,21 @@ def act(policy: VlaPolicy, inputs: PolicyInputs, greedy: bool = False, temperatu
     return ActOutput(tokens, dmask, logps, values, actions, visual if policy.vision_frozen else None)
 
 
-@torch.no_grad()
+def act_inference(policy: VlaPolicy, inputs: PolicyInputs, **kwargs) -> ActOutput:
+    """`act` under `torch.inference_mode` (no version counters, no view tracking): the same
+    kernels, so the same bits, 4-5% faster on `default` at 16 slots (22.1 against 23.1 ms on one
+    thread; issue 12). For callers that only read the outputs or copy them (evaluation, a
+    rollout's buffer): inference tensors cannot be saved for a backward, so an output that
+    goes into a graph as it is (e.g. `tokens` into `evaluate_actions` with grad) needs `act`."""
+    with torch.inference_mode():
+        return act(policy, inputs, **kwargs)
+
+
+@torch.inference_mode()
 def state_values(policy: VlaPolicy, inputs: PolicyInputs) -> torch.Tensor:
     """V(s) alone: the prefill and the value head, the values `act` returns, without decoding an
-    action (the bootstrap at a rollout cut or a truncation)."""
+    action (the bootstrap at a rollout cut or a truncation). Under inference mode (see
+    `act_inference`): the values are read as numbers."""
     with eval_mode(policy), policy.precision():
         h, *_ = prefill(policy, inputs)
         return policy.value(h)

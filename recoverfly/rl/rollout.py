@@ -197,13 +197,13 @@ class Collector:
 
     def _decode(self, buf: RolloutBuffer, slots: list[int]) -> list[dict]:
         """Sample the slots' actions and append their steps to the buffer (rewards come later)."""
-        from recoverfly.policy.decode import act
+        from recoverfly.policy.decode import act_inference
         from recoverfly.policy.inputs import build_inputs
 
         t0 = time.perf_counter()
         obs_batch = [policy_obs(self._obs[i]) for i in slots]
-        out = act(self.policy, build_inputs(self.policy, obs_batch), greedy=False,
-                  temperature=self.temperature, generator=self.generator)
+        out = act_inference(self.policy, build_inputs(self.policy, obs_batch), greedy=False,  # copied into the buffer
+                            temperature=self.temperature, generator=self.generator)
         for j, slot in enumerate(slots):
             flight = self._flights[slot]
             flight.traj.append(buf.add(obs_batch[j], out.tokens[j], out.mask[j], out.logprobs[j],

@@ -4,9 +4,10 @@ import pytest
 import torch
 
 from recoverfly.policy.decode import (
-    NEG, GrammarLogitsProcessor, act, evaluate_actions, generate_tokens, masked_entropy, masked_log_probs,
-    position_ids_from_mask, prefix_embeddings,
+    NEG, GrammarLogitsProcessor, act, act_inference, evaluate_actions, generate_tokens, masked_entropy,
+    masked_log_probs, position_ids_from_mask, prefix_embeddings, state_values,
 )
+from recoverfly.policy.model import enable_lora
 from recoverfly.policy.inputs import PolicyInputs, build_inputs
 
 from policy_fixtures import make_obs
@@ -68,6 +69,23 @@ def test_act_and_evaluate_agree(policy, inputs):
     # the gradient flows into the policy
     ev.logprobs.sum().backward()
     assert policy.vision.convs[0].weight.grad.abs().sum() > 0
+
+
+def test_inference_mode_gives_the_same_bits(policy, cfg):
+    """Evaluation and rollouts act under inference mode: the same tokens, log-probs, values and
+    visual tokens, bit for bit, as `act` (sampled with a seeded generator and greedy, prompts of
+    several lengths, the LoRA-wrapped RL policy with its frozen vision encoder)."""
+    enable_lora(policy, cfg.policy.lora)
+    batch = build_inputs(policy, make_obs(6, seed=2))
+    assert (batch.attention_mask == 0).any()
+    for kwargs in ({"greedy": True}, {"greedy": False, "temperature": 0.8}):
+        plain = act(policy, batch, generator=torch.Generator().manual_seed(4), **kwargs)
+        fast = act_inference(policy, batch, generator=torch.Generator().manual_seed(4), **kwargs)
+        assert fast.tokens.is_inference() and fast.visual is not None
+        for name in ("tokens", "mask", "logprobs", "values", "visual"):
+            assert torch.equal(getattr(plain, name), getattr(fast, name)), name
+        assert [a["command"].tolist() for a in plain.actions] == [a["command"].tolist() for a in fast.actions]
+    assert torch.equal(state_values(policy, batch), plain.values)
 
 
 def test_value_head_input_detached_by_default(policy, inputs):
