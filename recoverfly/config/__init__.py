@@ -27,6 +27,9 @@ from recoverfly.io import write_text
 PRESETS_DIR = Path(__file__).resolve().parents[1] / "presets"  # package data (pyproject)
 DEFAULT_PRESET = "default"
 CONFIG_FILE = "config.yaml"  # the resolved config, saved in every output directory
+# (section, key, the value that does what the code did before the key existed): at that value a
+# key leaves every hash as it was, so outputs made before it stay fresh.
+KEYS_ADDED_LATER = (("policy", "last_layer_rows", "all"),)
 
 
 class RunConfig(Section):
@@ -123,6 +126,9 @@ class RecoverflyConfig(Section):
         raw = self.to_dict()
         raw["run"] = {"seed": raw["run"]["seed"]}
         raw["data"].pop("dir", None)
+        for name, key, before in KEYS_ADDED_LATER:  # at the value they add, they leave the hash as it was
+            if raw.get(name, {}).get(key, None) == before:
+                raw[name].pop(key)
         for name, keys in (without or {}).items():
             for key in keys:
                 raw[name].pop(key)

@@ -65,6 +65,10 @@ class PolicyConfig(Section):
                            "reuse_tail: the tokenizer's last ordinary tokens become the action tokens (OpenVLA)")
     freeze_vision_tower: bool = Field(True, description="a VLM backbone's vision tower stays frozen (its projector trains)")
     gradient_checkpointing: bool = Field(False, description="recompute the LM's activations in backward (big backbones)")
+    last_layer_rows: Literal["all", "read"] = Field(
+        "all", description="read: the last decoder layer's queries, attention, o-projection and MLP only at the positions "
+                           "the policy reads (-38% FLOPs of a default PPO update; other rounding than all, the published "
+                           "numerics; Llama-like decoders)")
 
 
 class BCConfig(Section):

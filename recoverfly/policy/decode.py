@@ -112,6 +112,19 @@ def _finish(policy: VlaPolicy, tokens: torch.Tensor) -> torch.Tensor:
     return tokens
 
 
+def final_hidden(policy: VlaPolicy, decoder, embeds: torch.Tensor, mask: torch.Tensor, pos: torch.Tensor,
+                 read: int, cache=None) -> torch.Tensor:
+    """The final hidden states of the last `read` positions, [B, read, hidden]: the decoder at
+    every position, or with `policy.last_layer_rows: read` its last layer at these rows only
+    (`policy/read_rows.py`). `cache`: a KV cache to fill (a prefill)."""
+    if policy.cfg.last_layer_rows == "read":
+        from recoverfly.policy.read_rows import read_rows_forward
+
+        return read_rows_forward(decoder, embeds, mask, pos, read, cache)
+    return decoder(inputs_embeds=embeds, attention_mask=mask, position_ids=pos, cache=cache,
+                   use_cache=cache is not None).last_hidden_state[:, -read:]
+
+
 @torch.no_grad()
 def prefill(policy: VlaPolicy, inputs: PolicyInputs, decoder=None, visual: torch.Tensor | None = None):
     """Vision encoder + one pass over visual and prompt tokens, filling a KV cache.
@@ -122,8 +135,7 @@ def prefill(policy: VlaPolicy, inputs: PolicyInputs, decoder=None, visual: torch
     embeds, mask = prefix_embeddings(policy, inputs, visual)
     pos = position_ids_from_mask(mask)
     cache = DynamicCache(config=policy.backbone.config)
-    h = decoder(inputs_embeds=embeds, attention_mask=mask, position_ids=pos, cache=cache,
-                use_cache=True).last_hidden_state[:, -1]
+    h = final_hidden(policy, decoder, embeds, mask, pos, 1, cache)[:, -1]
     return h, mask, pos, cache
 
 
@@ -208,8 +220,7 @@ def evaluate_actions(policy: VlaPolicy, inputs: PolicyInputs, tokens: torch.Tens
         b = embeds.shape[0]
         seq = torch.cat([embeds, policy.embed_tokens(tokens[:, : N_DECISIONS - 1])], 1)
         am = torch.cat([am, torch.ones(b, N_DECISIONS - 1, dtype=am.dtype, device=am.device)], 1)
-        hidden = policy.decoder()(inputs_embeds=seq, attention_mask=am, position_ids=position_ids_from_mask(am),
-                                  use_cache=False).last_hidden_state[:, -N_DECISIONS:]
+        hidden = final_hidden(policy, policy.decoder(), seq, am, position_ids_from_mask(am), N_DECISIONS)
         values = policy.value(hidden[:, 0])
         allowed = policy.position_masks[:N_DECISIONS].unsqueeze(0).expand(b, -1, -1)
         logp = masked_log_probs(policy.action_logits(hidden), allowed, temperature)

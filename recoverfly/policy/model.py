@@ -150,6 +150,13 @@ class VlaPolicy(nn.Module):
         else:
             self.vision = VisionEncoder(cfg.vision.channels, cfg.vision.tokens_per_view, hidden)
         self.value_head = ValueHead(hidden, cfg.value_hidden)
+        if cfg.last_layer_rows == "read":
+            from recoverfly.errors import ConfigError
+            from recoverfly.policy.read_rows import unsupported_reason
+
+            reason = unsupported_reason(text_decoder(self.backbone))
+            if reason:
+                raise ConfigError(f"policy.last_layer_rows: read needs a Llama decoder; this backbone has {reason}")
         self.register_buffer("action_ids", torch.tensor(grammar.token_ids, dtype=torch.long), persistent=False)
         self.register_buffer("position_masks", grammar.position_masks(), persistent=False)
         self.peft_model = None  # PeftModel wrapper while an adapter is active (not a submodule)

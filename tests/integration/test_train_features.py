@@ -241,3 +241,22 @@ def test_nan_loss_keeps_the_last_checkpoint_and_the_cli_says_so_in_one_line(tiny
     lines = log_lines(out)
     assert len(lines) == cfg.ppo.rollout_epochs and lines[0] == json.loads(log)
     assert (out / "policy").is_dir()
+
+
+# -- g. the last layer at the rows read --------------------------------------------------
+
+def test_read_rows_train_a_stage_a_seed_fixes_from_an_init_made_with_every_row(tiny_run, tmp_path):
+    """`policy.last_layer_rows: read` trains an RL stage from the session's initial policy (BC
+    computed every row): the same seed gives the same weights and log, and the first update is
+    the one of every row, up to rounding (tiny's one layer is the last one; two layers:
+    tests/policy/test_read_rows.py)."""
+    runs = {name: train_stage(cfg_with(tiny_run, "ppo.rollout_epochs=1", *extra), 1,
+                              out=tmp_path / name, progress=False)
+            for name, extra in {"read": ["policy.last_layer_rows=read"], "again": ["policy.last_layer_rows=read"],
+                                "all": []}.items()}
+    read, again, full = (weights(runs[n] / "policy") for n in ("read", "again", "all"))
+    assert all(torch.equal(read[k], again[k]) for k in read)
+    assert strip_timing(log_lines(runs["read"])) == strip_timing(log_lines(runs["again"]))
+    (first_read,), (first_all,) = log_lines(runs["read"])[:1], log_lines(runs["all"])[:1]
+    for key in (K.LOSS, K.VALUE_LOSS, K.KL_REF):
+        assert first_read[key] == pytest.approx(first_all[key], rel=1e-3, abs=1e-6), key
