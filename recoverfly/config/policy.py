@@ -68,7 +68,7 @@ class PolicyConfig(Section):
     last_layer_rows: Literal["all", "read"] = Field(
         "all", description="read: the last decoder layer's queries, attention, o-projection and MLP only at the positions "
                            "the policy reads (-38% FLOPs of a default PPO update; other rounding than all, the published "
-                           "numerics; Llama-like decoders)")
+                           "numerics; Llama decoders)")
 
 
 class BCConfig(Section):
