@@ -21,11 +21,11 @@ sliding window), so it is refused in one line.
 
 from __future__ import annotations
 
-import inspect
 import sys
 
 import torch
 from torch import nn
+from transformers.masking_utils import create_causal_mask
 
 SUPPORTED_ATTENTION = ("LlamaAttention",)
 ATTENTION_IMPLEMENTATIONS = ("sdpa", "eager")
@@ -50,27 +50,17 @@ def read_rows_forward(decoder: nn.Module, embeds: torch.Tensor, mask: torch.Tens
                       read: int, cache=None) -> torch.Tensor:
     """The final (normed) hidden states of the last `read` positions, [B, read, hidden], as
     `decoder(...).last_hidden_state[:, -read:]` (with `cache`, filled as that call fills it)."""
-    from transformers.masking_utils import create_causal_mask
-
     causal = create_causal_mask(decoder.config, embeds, mask, cache, position_ids)  # the model's own mask
     position_embeddings = decoder.rotary_emb(embeds, position_ids=position_ids)
-    cache_kwargs = {_cache_keyword(decoder.layers[0]): cache, "use_cache": cache is not None}
     hidden = embeds
     for layer in decoder.layers[:-1]:
         hidden = layer(hidden, attention_mask=causal, position_embeddings=position_embeddings,
-                       position_ids=position_ids, **cache_kwargs)
-    hidden = _last_layer(decoder.layers[-1], hidden, causal, mask, position_embeddings, read, cache,
-                         decoder.config._attn_implementation)
-    return decoder.norm(hidden)
+                       position_ids=position_ids, cache=cache, use_cache=cache is not None)
+    return decoder.norm(_last_layer(decoder.layers[-1], hidden, causal, position_embeddings, read, cache))
 
 
-def _cache_keyword(layer: nn.Module) -> str:
-    """The layers' name for the KV cache (`cache` in transformers 5, `past_key_values` before)."""
-    return "cache" if "cache" in inspect.signature(type(layer).forward).parameters else "past_key_values"
-
-
-def _last_layer(layer: nn.Module, hidden: torch.Tensor, causal, mask: torch.Tensor, position_embeddings,
-                read: int, cache, implementation: str) -> torch.Tensor:
+def _last_layer(layer: nn.Module, hidden: torch.Tensor, causal: torch.Tensor | None, position_embeddings,
+                read: int, cache) -> torch.Tensor:
     """The decoder layer's forward (pre-norm attention, then pre-norm MLP, each with its
     residual) with queries, o-projection and MLP at the last `read` rows only."""
     attn = layer.self_attn
@@ -81,26 +71,20 @@ def _last_layer(layer: nn.Module, hidden: torch.Tensor, causal, mask: torch.Tens
     k = attn.k_proj(x).view(batch, length, -1, attn.head_dim).transpose(1, 2)
     v = attn.v_proj(x).view(batch, length, -1, attn.head_dim).transpose(1, 2)
     cos, sin = position_embeddings
-    q, _ = module.apply_rotary_pos_emb(q, q, cos[:, -read:], sin[:, -read:])
-    _, k = module.apply_rotary_pos_emb(k, k, cos, sin)
+    q, k = _rotated(module, q, cos[:, -read:], sin[:, -read:]), _rotated(module, k, cos, sin)
     if cache is not None:
         k, v = cache.update(k, v, attn.layer_idx)
-    rows_mask = causal[:, :, -read:] if causal is not None else _causal_rows(mask, read, k.shape[2])
-    if implementation == "eager" and rows_mask.dtype == torch.bool:
-        rows_mask = torch.zeros(rows_mask.shape, dtype=q.dtype, device=q.device).masked_fill(
-            ~rows_mask, torch.finfo(q.dtype).min)
-    attention = module.eager_attention_forward if implementation == "eager" else \
-        module.ALL_ATTENTION_FUNCTIONS[implementation]
-    out, _ = attention(attn, q, k, v, rows_mask, dropout=0.0, scaling=attn.scaling)
+    if causal is None:  # sdpa without padding, left to `is_causal`: a cut query block needs the mask
+        causal = torch.ones(k.shape[2], k.shape[2], dtype=torch.bool, device=k.device).tril()[None, None]
+    attention = module.ALL_ATTENTION_FUNCTIONS.get_interface(attn.config._attn_implementation,
+                                                             module.eager_attention_forward)  # as the layer picks it
+    out, _ = attention(attn, q, k, v, causal[:, :, -read:], dropout=0.0, scaling=attn.scaling)
     out = attn.o_proj(out.reshape(batch, read, -1).contiguous())
     rows = hidden[:, -read:] + out
     return rows + layer.mlp(layer.post_attention_layernorm(rows))
 
 
-def _causal_rows(mask: torch.Tensor, read: int, kv_length: int) -> torch.Tensor:
-    """The causal mask of the last `read` queries over `kv_length` keys, [B, 1, read, kv], where
-    the model left it to `is_causal` (no padding): a cut query block needs it explicit."""
-    keys = torch.arange(kv_length, device=mask.device)
-    queries = torch.arange(kv_length - read, kv_length, device=mask.device)
-    allowed = keys[None, :] <= queries[:, None]
-    return (allowed[None] & mask[:, -kv_length:].bool()[:, None, :])[:, None]
+def _rotated(module, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """One tensor's rotary embedding, as the family's `apply_rotary_pos_emb` computes it (which
+    takes queries and keys of one length: called with the keys twice, it rotates them twice)."""
+    return x * cos.unsqueeze(1) + module.rotate_half(x) * sin.unsqueeze(1)
