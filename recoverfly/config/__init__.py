@@ -27,9 +27,10 @@ from recoverfly.io import write_text
 PRESETS_DIR = Path(__file__).resolve().parents[1] / "presets"  # package data (pyproject)
 DEFAULT_PRESET = "default"
 CONFIG_FILE = "config.yaml"  # the resolved config, saved in every output directory
-# (section, key, the value that does what the code did before the key existed): at that value a
-# key leaves every hash as it was, so outputs made before it stay fresh.
-KEYS_ADDED_LATER = (("policy", "last_layer_rows", "all"),)
+# Keys that change only how a result is computed, not what (section -> keys): like the thread
+# count they change floating-point rounding, so no hash holds them and outputs made at another
+# value stay fresh (valid, not bit-identical).
+ROUNDING_KEYS = {"policy": ("last_layer_rows",)}
 
 
 class RunConfig(Section):
@@ -117,19 +118,17 @@ class RecoverflyConfig(Section):
     def section_hash(self, *sections: str, without: Mapping[str, Sequence[str]] | None = None) -> str:
         """Stable hash of some sections: the key that decides whether an output is stale.
 
-        Where things live and how they run (run.dir, data.dir, threads, workers, device) are
-        left out: only `run.seed` counts from `run`. Workers never change results; the thread
-        count and the device change floating-point rounding, so results made with another
-        are valid but not bit-identical (README, "Determinism and resuming"). `without`: keys
+        Where things live and how they run (run.dir, data.dir, threads, workers, device,
+        `ROUNDING_KEYS`) are left out: only `run.seed` counts from `run`. Workers never change
+        results; the thread count, the device and `policy.last_layer_rows` change floating-point
+        rounding, so results made with another are valid but not bit-identical (README,
+        "Determinism and resuming"). `without`: keys
         of a section that the output does not depend on (a section -> its left-out keys).
         """
         raw = self.to_dict()
         raw["run"] = {"seed": raw["run"]["seed"]}
         raw["data"].pop("dir", None)
-        for name, key, before in KEYS_ADDED_LATER:  # at the value they add, they leave the hash as it was
-            if raw.get(name, {}).get(key, None) == before:
-                raw[name].pop(key)
-        for name, keys in (without or {}).items():
+        for name, keys in [*ROUNDING_KEYS.items(), *(without or {}).items()]:
             for key in keys:
                 raw[name].pop(key)
         payload = {name: raw[name] for name in sections}

@@ -65,10 +65,10 @@ class PolicyConfig(Section):
                            "reuse_tail: the tokenizer's last ordinary tokens become the action tokens (OpenVLA)")
     freeze_vision_tower: bool = Field(True, description="a VLM backbone's vision tower stays frozen (its projector trains)")
     gradient_checkpointing: bool = Field(False, description="recompute the LM's activations in backward (big backbones)")
-    last_layer_rows: Literal["all", "read"] = Field(
+    last_layer_rows: Literal["all", "read", "auto"] = Field(
         "all", description="read: the last decoder layer's queries, attention, o-projection and MLP only at the positions "
-                           "the policy reads (-38% FLOPs of a default PPO update; other rounding than all, the published "
-                           "numerics; Llama decoders)")
+                           "the policy reads (-38% FLOPs of a default PPO update; Llama decoders); auto: read where the "
+                           "decoder supports it, all elsewhere. The same mathematics in other rounding (in no hash)")
 
 
 class BCConfig(Section):

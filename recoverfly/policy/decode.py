@@ -115,9 +115,10 @@ def _finish(policy: VlaPolicy, tokens: torch.Tensor) -> torch.Tensor:
 def final_hidden(policy: VlaPolicy, decoder, embeds: torch.Tensor, mask: torch.Tensor, pos: torch.Tensor,
                  read: int, cache=None) -> torch.Tensor:
     """The final hidden states of the last `read` positions, [B, read, hidden]: the decoder at
-    every position, or with `policy.last_layer_rows: read` its last layer at these rows only
-    (`policy/read_rows.py`). `cache`: a KV cache to fill (a prefill)."""
-    if policy.cfg.last_layer_rows == "read":
+    every position, or where `policy.last_layer_rows` reads the rows (read; auto on a Llama
+    decoder) its last layer at these rows only (`policy/read_rows.py`). `cache`: a KV cache to
+    fill (a prefill)."""
+    if policy.reads_rows:
         from recoverfly.policy.read_rows import read_rows_forward
 
         return read_rows_forward(decoder, embeds, mask, pos, read, cache)

@@ -150,13 +150,7 @@ class VlaPolicy(nn.Module):
         else:
             self.vision = VisionEncoder(cfg.vision.channels, cfg.vision.tokens_per_view, hidden)
         self.value_head = ValueHead(hidden, cfg.value_hidden)
-        if cfg.last_layer_rows == "read":
-            from recoverfly.errors import ConfigError
-            from recoverfly.policy.read_rows import unsupported_reason
-
-            reason = unsupported_reason(text_decoder(self.backbone))
-            if reason:
-                raise ConfigError(f"policy.last_layer_rows: read needs a Llama decoder; this backbone has {reason}")
+        self.reads_rows = self._reads_rows(cfg.last_layer_rows)  # decode.final_hidden's choice
         self.register_buffer("action_ids", torch.tensor(grammar.token_ids, dtype=torch.long), persistent=False)
         self.register_buffer("position_masks", grammar.position_masks(), persistent=False)
         self.peft_model = None  # PeftModel wrapper while an adapter is active (not a submodule)
@@ -166,6 +160,20 @@ class VlaPolicy(nn.Module):
         if cfg.gradient_checkpointing:
             self.backbone.activation_checkpointing_enable({"use_reentrant": False})
             self.train()
+
+    def _reads_rows(self, rows: str) -> bool:
+        """`policy.last_layer_rows` for this backbone: `auto` reads the rows where the decoder
+        supports it and runs every row elsewhere; `read` on another decoder is one line."""
+        if rows == "all":
+            return False
+        from recoverfly.errors import ConfigError
+        from recoverfly.policy.read_rows import unsupported_reason
+
+        reason = unsupported_reason(text_decoder(self.backbone))
+        if reason and rows == "read":
+            raise ConfigError(f"policy.last_layer_rows: read needs a Llama decoder; this backbone has {reason} "
+                              "(auto runs every row there)")
+        return reason is None
 
     def train(self, mode: bool = True) -> "VlaPolicy":
         """As nn.Module.train. With gradient checkpointing every module stays in eval mode (all

@@ -10,8 +10,9 @@ update from 243 to 152 MFLOP per transition (issue 12).
 
 The same mathematics, not the same bits: the gradients of the last layer's weights sum over
 the rows read only, and the batched kernels see other shapes, so results differ from `all`'s
-at rounding level. Hence `all` stays the default, the numerics every published result was
-made with. Supported for Llama decoders (`LlamaModel`: the built-in backbone, and the text
+at rounding level (`default` reads `read`; the code default and `earlier_semantics` keep `all`,
+the numerics their results were made with). With gradient checkpointing the last layer is
+recomputed in backward as the others are. Supported for Llama decoders (`LlamaModel`: the built-in backbone, and the text
 model of a Llama-based VLM such as LLaVA): the model's `rotary_emb`, `norm` and `layers`,
 each with `self_attn.{q,k,v,o}_proj`, `input_layernorm`, `post_attention_layernorm` and
 `mlp`; the mask is the one the model itself builds (`create_causal_mask`), cut to the rows
@@ -25,6 +26,7 @@ import sys
 
 import torch
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 from transformers.masking_utils import create_causal_mask
 
 SUPPORTED_ATTENTION = ("LlamaAttention",)
@@ -56,7 +58,12 @@ def read_rows_forward(decoder: nn.Module, embeds: torch.Tensor, mask: torch.Tens
     for layer in decoder.layers[:-1]:
         hidden = layer(hidden, attention_mask=causal, position_embeddings=position_embeddings,
                        position_ids=position_ids, cache=cache, use_cache=cache is not None)
-    return decoder.norm(_last_layer(decoder.layers[-1], hidden, causal, position_embeddings, read, cache))
+    last = decoder.layers[-1]
+    if getattr(last, "gradient_checkpointing", False) and last.training and torch.is_grad_enabled():
+        rows = checkpoint(_last_layer, last, hidden, causal, position_embeddings, read, cache, use_reentrant=False)
+    else:
+        rows = _last_layer(last, hidden, causal, position_embeddings, read, cache)
+    return decoder.norm(rows)
 
 
 def _last_layer(layer: nn.Module, hidden: torch.Tensor, causal: torch.Tensor | None, position_embeddings,

@@ -26,6 +26,12 @@ eval:
   num_envs: 32
   pipeline_stages: 2
   pipeline_workers: shared
+policy:
+  # The last decoder layer at the rows the policy reads only, on a Llama decoder (the built-in
+  # one; every row on others; issue 12): a PPO update does 38% fewer FLOPs in ~25% less time,
+  # behaviour cloning 29% fewer. The same mathematics in other rounding; the committed initial
+  # policy was made with `all` and stays fresh (no hash holds the key).
+  last_layer_rows: auto
 bc:
   epochs: 8
   augment: true        # corrective states (the TravelUAV-DA analogue): +14 pp seen SR in our runs

@@ -1,8 +1,11 @@
 # default's training semantics and episode rules before they were chosen on val: the settings
 # of the earlier published results (docs/results/default_earlier), in RLinf's keys. `tiny` and
 # `quickstart` build on it, so their results do not change with default's. Only these keys
-# differ from default; its test splits and seeds are default's.
+# differ from default; its test splits and seeds are default's (and its last layer at every row,
+# as those results were computed: `read` is default's other rounding of the same mathematics).
 base: default
+policy:
+  last_layer_rows: all
 eval:
   far_stop: end         # the paper's episode rules
   away_rule: paper

@@ -62,14 +62,16 @@ def test_a_bf16_backbone_keeps_log_probs_and_values_in_fp32(tiny_vlms, inputs):
     assert all(p.grad is not None for p in policy.adapter_parameters())
 
 
-def test_gradient_checkpointing_gives_the_same_gradients(cfg, inputs):
+@pytest.mark.parametrize("rows", ["all", "read"])
+def test_gradient_checkpointing_gives_the_same_gradients(cfg, inputs, rows):
     grads, calls = [], []
     for on in (False, True):
-        policy = build_policy(cfg.with_overrides({"policy.gradient_checkpointing": on}), TEXTS, seed=0)
+        policy = build_policy(cfg.with_overrides({"policy.gradient_checkpointing": on, "policy.last_layer_rows": rows}),
+                              TEXTS, seed=0)
         out = act(policy, inputs, greedy=True)
-        attn = policy.backbone.model.layers[0].self_attn
+        norm = policy.backbone.model.layers[-1].input_layernorm  # the last layer: `read` runs it itself
         count = []
-        attn.register_forward_hook(lambda module, *_: count.append(module.training))
+        norm.register_forward_hook(lambda module, *_: count.append(module.training))
         policy.train()
         ev = evaluate_actions(policy, inputs, out.tokens, out.mask)
         ev.logprobs.sum().backward()

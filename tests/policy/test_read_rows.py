@@ -86,30 +86,34 @@ def test_read_rows_refuse_a_decoder_they_do_not_know_in_one_line(tmp_path):
     cfg = load_config("default", {**TWO_LAYERS, "policy.backbone.path": str(make_tiny_gpt2(tmp_path)),
                                   "policy.last_layer_rows": "read"})
     with pytest.raises(ConfigError, match=r"^policy.last_layer_rows: read needs a Llama decoder; this backbone has "
-                                          r"a GPT2Model \(no layers, rotary_emb and norm\)$"):
+                                          r"a GPT2Model \(no layers, rotary_emb and norm\) \(auto runs every row there\)$"):
         build_policy(cfg, TEXTS, seed=0)
+    assert not build_policy(cfg.with_overrides({"policy.last_layer_rows": "auto"}), TEXTS, seed=0).reads_rows
 
 
-def test_the_published_numerics_keep_every_hash():
-    """`all` (the default) leaves a config's hashes as they were before the key existed: the
-    committed initial policy of `default` was made then, and is still fresh; `read` is another
-    experiment."""
+def test_the_key_is_in_no_hash():
+    """`last_layer_rows` changes rounding only, like the thread count: at either value a config's
+    hashes are those from before the key existed, so the committed initial policy of `default`
+    (made with `all`) is fresh for `default`, which reads `read`."""
     import json
     from pathlib import Path
 
-    from recoverfly.rl.run_dir import pretrain_hash
+    from recoverfly.rl.run_dir import pretrain_hash, stage_hash
 
     meta = json.loads((Path(__file__).parents[2] / "docs/results/default/init/train_meta.json").read_text())
-    assert pretrain_hash(load_config("default")) == meta["config"]
-    assert pretrain_hash(load_config("default", {"policy.last_layer_rows": "read"})) != meta["config"]
+    assert load_config("default").policy.last_layer_rows == "auto"
+    for rows in ("all", "read", "auto"):
+        assert pretrain_hash(load_config("default", {"policy.last_layer_rows": rows})) == meta["config"]
+        assert stage_hash(load_config("default", {"policy.last_layer_rows": rows})) == stage_hash(load_config("default"))
 
 
 @pytest.mark.parametrize("vlm", ["llava", "idefics3"])
 def test_read_rows_run_the_text_model_of_a_llama_based_vlm(tiny_vlms, vlm):
     outputs = {}
-    for rows in ("all", "read"):
+    for rows in ("all", "read", "auto"):
         cfg = load_config("default", {**TINY, "policy.backbone.path": str(tiny_vlms[vlm]), "policy.last_layer_rows": rows})
         policy = build_policy(cfg, TEXTS, seed=0)
+        assert policy.reads_rows == (rows != "all")
         inputs = build_inputs(policy, make_obs(3))
         out = act(policy, inputs, greedy=True)
         outputs[rows] = (out.tokens, evaluate_actions(policy, inputs, out.tokens, out.mask).logprobs)
