@@ -10,6 +10,7 @@ run:
   dtype: float32
   threads: null
   num_workers: 0
+  jobs: 1
   tensorboard: false
 sim:
   image_size: 64
@@ -130,8 +131,10 @@ eval:
   save_trajectories: false
   greedy: true
   temperature: 1.0
-  num_envs: 16
+  num_envs: 32
   pipeline_stages: 2
+  pipeline_workers: shared
+  threads: null
   fixed_command:
   - 2.5
   - 0.0
@@ -168,6 +171,7 @@ policy:
   action_tokens: add
   freeze_vision_tower: true
   gradient_checkpointing: false
+  last_layer_rows: auto
 bc:
   train: full
   epochs: 8
