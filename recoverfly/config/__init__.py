@@ -122,8 +122,8 @@ class RecoverflyConfig(Section):
         `ROUNDING_KEYS`) are left out: only `run.seed` counts from `run`. Workers never change
         results; the thread count, the device and `policy.last_layer_rows` change floating-point
         rounding, so results made with another are valid but not bit-identical (README,
-        "Determinism and resuming"). `without`: keys
-        of a section that the output does not depend on (a section -> its left-out keys).
+        "Determinism and resuming"). `without`: keys of a section that the output does not
+        depend on (a section -> its left-out keys).
         """
         raw = self.to_dict()
         raw["run"] = {"seed": raw["run"]["seed"]}

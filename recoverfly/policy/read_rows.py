@@ -10,10 +10,11 @@ update from 243 to 152 MFLOP per transition (issue 12).
 
 The same mathematics, not the same bits: the gradients of the last layer's weights sum over
 the rows read only, and the batched kernels see other shapes, so results differ from `all`'s
-at rounding level (`default` reads `read`; the code default and `earlier_semantics` keep `all`,
-the numerics their results were made with). With gradient checkpointing the last layer is
-recomputed in backward as the others are. Supported for Llama decoders (`LlamaModel`: the built-in backbone, and the text
-model of a Llama-based VLM such as LLaVA): the model's `rotary_emb`, `norm` and `layers`,
+at rounding level (`default` reads the rows with `auto`; the code default and
+`earlier_semantics` keep `all`, the numerics their results were made with). With gradient
+checkpointing the last layer is recomputed in backward as the others are. Supported for Llama
+decoders (`LlamaModel`: the built-in backbone, and the text model of a Llama-based VLM such as
+LLaVA): the model's `rotary_emb`, `norm` and `layers`,
 each with `self_attn.{q,k,v,o}_proj`, `input_layernorm`, `post_attention_layernorm` and
 `mlp`; the mask is the one the model itself builds (`create_causal_mask`), cut to the rows
 read. Another family needs its own attention checked first (Qwen3's head norms, Mistral's

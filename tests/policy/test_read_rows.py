@@ -94,7 +94,7 @@ def test_read_rows_refuse_a_decoder_they_do_not_know_in_one_line(tmp_path):
 def test_the_key_is_in_no_hash():
     """`last_layer_rows` changes rounding only, like the thread count: at either value a config's
     hashes are those from before the key existed, so the committed initial policy of `default`
-    (made with `all`) is fresh for `default`, which reads `read`."""
+    (made with `all`) is fresh for `default`, which sets `auto`."""
     import json
     from pathlib import Path
 
