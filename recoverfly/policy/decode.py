@@ -31,6 +31,7 @@ from transformers import DynamicCache, LogitsProcessor, LogitsProcessorList
 from recoverfly.policy.actions import K_MAX, ActionGrammar
 from recoverfly.policy.inputs import PolicyInputs
 from recoverfly.policy.model import VlaPolicy
+from recoverfly.policy.read_rows import read_rows_forward
 
 NEG = torch.finfo(torch.float32).min
 N_DECISIONS = 4
@@ -119,8 +120,6 @@ def final_hidden(policy: VlaPolicy, decoder, embeds: torch.Tensor, mask: torch.T
     decoder) its last layer at these rows only (`policy/read_rows.py`). `cache`: a KV cache to
     fill (a prefill)."""
     if policy.reads_rows:
-        from recoverfly.policy.read_rows import read_rows_forward
-
         return read_rows_forward(decoder, embeds, mask, pos, read, cache)
     return decoder(inputs_embeds=embeds, attention_mask=mask, position_ids=pos, cache=cache,
                    use_cache=cache is not None).last_hidden_state[:, -read:]
