@@ -51,6 +51,9 @@ class RunConfig(Section):
     jobs: int = Field(1, ge=1, description="training runs (variant x training seed) of `study` and `pipeline` at "
                                           "once, each in a process of its own with its own env workers; results do "
                                           "not depend on it")
+    idle_worlds: int = Field(16, ge=0, description="built scene worlds each env process keeps for its slots when they "
+                                                 "leave them (~30 MiB each on default), so a slot moving to a scene "
+                                                 "another left builds none; results do not depend on it")
     tensorboard: bool = Field(False, description="also write training scalars for TensorBoard (needs `tensorboard`)")
 
     @field_validator("train_seeds")

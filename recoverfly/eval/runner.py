@@ -39,9 +39,10 @@ def next_job(queue: deque[Job], scene: str | None, lookahead: int) -> Job | None
     """The job a freed slot plays next: the first of the next `lookahead` queued jobs in the
     slot's last scene, else the head of the queue (None when it is empty).
 
-    Each env slot keeps one world (`UavVlnEnv.max_worlds`); a job in another scene builds a new
-    one, ~60 ms of a worker's time, against ~5 ms for a step (issue 12: 108 of the first 120
-    `seen` resets in queue order, 47 with this rule). An episode's result does not depend on its
+    Each env slot keeps one world (`UavVlnEnv.max_worlds`); a job in another scene takes one
+    that a slot of its process left (`sim/world_pool.py`) or builds one, ~60 ms of a worker's
+    time, against ~5 ms for a step (issue 12: 108 of the first 120 `seen` resets in queue order,
+    47 with this rule). An episode's result does not depend on its
     slot or on what its world played before (`tests/eval/test_runner_scenes.py`), so this
     changes only the speed; the short look-ahead keeps the queue's longest-routes-first order,
     which keeps the tail short."""

@@ -4,7 +4,9 @@ A step rotates, then translates the kinematic drone (blocked moves leave it in p
 front RGB + depth and down RGB, runs the event tracker and computes the eq. 2 reward. The
 simulator is a backend (`sim/backend.py`; PyBullet's `World` unless `backend_factory` says
 otherwise), one per scene, cached per scene id (LRU, `max_worlds`, default 1 = only the current
-scene's): an episode in the same scene only re-places the objects; a new scene closes the oldest.
+scene's): an episode in the same scene only re-places the objects. A world the env leaves goes to
+its `WorldPool` (`sim/world_pool.py`: the env slots of one process share one, `run.idle_worlds`),
+so a slot that moves to a scene another slot left takes that world instead of building one.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from recoverfly.sim.reward import reward_terms
 from recoverfly.sim.scene import get_scene
 from recoverfly.sim.scene_spec import ObjectSpec, SceneSpec
 from recoverfly.sim.world import World
+from recoverfly.sim.world_pool import WorldPool
 
 ENV_ID = "recoverfly/UavVln-v0"  # registered by `import recoverfly` (recoverfly/__init__.py, data/task_env.py)
 
@@ -76,7 +79,8 @@ class UavVlnEnv(gym.Env):
         self.backend_factory = backend_factory or World
         self.default_episode = default_episode
         self.max_worlds = max(1, int(max_worlds))
-        self._worlds: OrderedDict[str, SimBackend] = OrderedDict()
+        self._worlds: OrderedDict[str, SimBackend] = OrderedDict()  # in use by this env
+        self.pool = WorldPool(0)  # its own, keeping nothing, until `share_worlds`
         n = cfg.sim.image_size
         a = cfg.sim.actions
         self.observation_space = spaces.Dict({
@@ -99,14 +103,20 @@ class UavVlnEnv(gym.Env):
         self._done = True
 
     # -- worlds --------------------------------------------------------------------------
+    def share_worlds(self, pool: WorldPool) -> None:
+        """Leave worlds to `pool`, and take them from it, from now on (`sim/vector.py` gives the
+        slots of one process one pool)."""
+        self.pool = pool
+
     def _world_for(self, scene_id: str) -> SimBackend:
         if scene_id in self._worlds:
             self._worlds.move_to_end(scene_id)
             return self._worlds[scene_id]
         while len(self._worlds) >= self.max_worlds:
-            _, old = self._worlds.popitem(last=False)
-            old.close()
-        world = self.backend_factory(self.scene_lookup(scene_id, self.cfg.data), self.cfg.sim)
+            self.pool.give(*self._worlds.popitem(last=False))
+        world = self.pool.take(scene_id)
+        if world is None:
+            world = self.backend_factory(self.scene_lookup(scene_id, self.cfg.data), self.cfg.sim)
         self._worlds[scene_id] = world
         return world
 

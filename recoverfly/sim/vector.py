@@ -28,6 +28,8 @@ which a rollout's fixed steps per slot would see: this is for evaluation.
 
 Each slot's env comes from `env_factory()` (default: a `UavVlnEnv` over PyBullet with the given
 scene lookup, object builder and episode rules), so the same vector runs any simulator backend.
+The slots of one backend share one `WorldPool` (`run.idle_worlds`): a slot moving to a scene
+that another slot of its process left takes that world instead of building one.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from recoverfly.sim.records import EpisodeRecord
 from recoverfly.sim.events import PAPER_RULES, EpisodeRules
 from recoverfly.sim.env import UavVlnEnv
 from recoverfly.sim.obs_buffer import ObsBuffer
+from recoverfly.sim.world_pool import WorldPool
 
 EpisodeSource = Callable[[int], EpisodeRecord | None]
 EnvFactory = Callable[[], UavVlnEnv]  # picklable (a module-level function or a partial of one) for workers
@@ -108,6 +111,7 @@ class _Server:
 
     def __init__(self, env_factory: EnvFactory, slots):
         self.envs = {s: env_factory() for s in slots}
+        self.pool = _shared_pool(self.envs.values())
         self.busy_s = 0.0
 
     def __call__(self, cmd: str, payload: dict):
@@ -123,6 +127,17 @@ class _Server:
     def close(self) -> None:
         for env in self.envs.values():
             env.close()
+        self.pool.close()
+
+
+def _shared_pool(envs) -> WorldPool:
+    """One pool for the slots of a backend, `run.idle_worlds` worlds big (an env of another kind,
+    without `share_worlds`, keeps its worlds to itself)."""
+    sharing = [env for env in envs if hasattr(env, "share_worlds")]
+    pool = WorldPool(sharing[0].cfg.run.idle_worlds if sharing else 0)
+    for env in sharing:
+        env.share_worlds(pool)
+    return pool
 
 
 def _worker_main(conn, env_factory: EnvFactory, slots, buffer: ObsBuffer) -> None:
