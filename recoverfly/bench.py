@@ -137,9 +137,17 @@ def time_shares(env_s: float, policy_s: float, rollout_s: float, update_s: float
             "share_other": max(0.0, rollout_s - env_s - policy_s) / total}
 
 
-def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: int = 2) -> dict:
+BENCH_TRAIN_TASKS = ("all", "first")  # `bench_train`'s task draws
+
+
+def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: int = 2, tasks: str = "all") -> dict:
     """Rollout env-steps/s with the policy in the loop, PPO update tokens/s, time shares, the
-    update's FLOP/s against the matmul peak, FLOPs per transition and peak memory."""
+    update's FLOP/s against the matmul peak, FLOPs per transition and peak memory.
+
+    `tasks`: "all" plays the train split's tasks in a seeded shuffle, so the slots move between
+    its scenes as a stage's do (building or reusing their worlds); "first" its first 64 tasks,
+    which on a prepared dataset lie in one scene (what this bench played before issue 12's
+    ninth round)."""
     import copy
 
     import torch
@@ -157,12 +165,17 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
 
     configure_torch(cfg.run.threads)
     console = console or Console()
-    episodes = _dataset_episodes(cfg)
+    episodes = _dataset_episodes(cfg, limit=None if tasks == "all" else 64)
     scene_lookup = object_builder = None
     if not episodes:
         from recoverfly.sim.testing import city_episodes, fixture_object, fixture_scene
 
         episodes, scene_lookup, object_builder = city_episodes(16), fixture_scene, fixture_object
+    elif tasks == "all":
+        import numpy as np
+
+        episodes = [episodes[i] for i in np.random.default_rng(0).permutation(len(episodes))]
+    console.print(f"tasks          {len(episodes)} train tasks in {len({ep.scene for ep in episodes})} scene(s), in turn")
     policy = build_initial_policy(cfg, episodes)
     if cfg.ppo.finetune == "lora":
         enable_lora(policy, cfg.policy.lora)

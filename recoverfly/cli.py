@@ -399,11 +399,16 @@ def bench_evaluate_cmd(
 
 @bench_app.command("train")
 @user_errors
-def bench_train_cmd(config: Optional[str] = ConfigOpt, set_: Optional[list[str]] = SetOpt) -> None:
+def bench_train_cmd(config: Optional[str] = ConfigOpt, set_: Optional[list[str]] = SetOpt,
+                    tasks: str = typer.Option("all", "--tasks", metavar="all|first",
+                                              help="all: the train split's tasks in a seeded shuffle, over all its "
+                                                   "scenes, as a stage draws them; first: its first 64 (one scene)")) -> None:
     """Rollout env-steps/s, PPO update tokens/s and where the time goes."""
-    from recoverfly.bench import bench_train
+    from recoverfly.bench import BENCH_TRAIN_TASKS, bench_train
 
-    bench_train(_load(config, set_))
+    if tasks not in BENCH_TRAIN_TASKS:
+        raise UserError(f"--tasks {tasks!r}: expected one of {', '.join(BENCH_TRAIN_TASKS)}")
+    bench_train(_load(config, set_), tasks=tasks)
 
 
 @bench_app.command("pretrain")

@@ -91,6 +91,19 @@ def test_bench_train_prints_speeds_and_time_shares(tiny_run):
     env, policy, update, other = (int(g) for g in shares.groups())
     assert env > 0 and policy > 0 and update > 0
     assert abs(env + policy + update + other - 100) <= 2  # four shares, each rounded to 1%
+    from recoverfly.config import load_config
+    from recoverfly.data.prepare import load_dataset
+
+    train = load_dataset(load_config("tiny", overrides)).split("train")
+    drawn = re.search(r"^tasks\s+(\d+) train tasks in (\d+) scene", out, re.M)
+    assert drawn and (int(drawn.group(1)), int(drawn.group(2))) == (len(train), len({ep.scene for ep in train})), out
+    assert int(drawn.group(2)) > 1  # the slots move between scenes, as a stage's do
+
+
+def test_bench_train_refuses_an_unknown_task_draw_in_one_line():
+    res = runner.invoke(app, ["bench", "train", "-c", "tiny", "--tasks", "some"])
+    assert res.exit_code == 2
+    assert "--tasks 'some': expected one of all, first" in res.output and "Traceback" not in res.output
 
 
 def test_time_shares_split_the_epoch_wall_time():
