@@ -140,20 +140,23 @@ def time_shares(env_s: float, policy_s: float, rollout_s: float, update_s: float
 BENCH_TRAIN_TASKS = ("all", "first")  # `bench_train`'s task draws
 
 
-def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: int = 2, tasks: str = "all") -> dict:
+def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: int = 2, tasks: str = "all",
+                policy_dir: str | None = None) -> dict:
     """Rollout env-steps/s with the policy in the loop, PPO update tokens/s, time shares, the
     update's FLOP/s against the matmul peak, FLOPs per transition and peak memory.
 
     `tasks`: "all" plays the train split's tasks in a seeded shuffle, so the slots move between
     its scenes as a stage's do (building or reusing their worlds); "first" its first 64 tasks,
     which on a prepared dataset lie in one scene (what this bench played before issue 12's
-    ninth round)."""
+    ninth round). `policy_dir`: a checkpoint to start from, as `train --init` does (a trained
+    policy flies episodes as long as a stage's; a fresh one, the default, crashes within a few
+    steps, so its slots reset far more often)."""
     import copy
 
     import torch
 
     from recoverfly.perf import count_flops
-    from recoverfly.policy.model import enable_lora
+    from recoverfly.policy.checkpoint import load_policy
     from recoverfly.rl.bc import build_initial_policy
     from recoverfly.rl.loop import TrainLoop, configure_torch
     from recoverfly.rl.optim import split_params
@@ -161,6 +164,7 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
     from recoverfly.rl.ppo import planned_optimizer_steps, ppo_update
     from recoverfly.rl.rollout import Collector
     from recoverfly.rl.reference import Reference
+    from recoverfly.rl.trainer import prepare_finetune
     from recoverfly.sim.vector import VectorEnv
 
     configure_torch(cfg.run.threads)
@@ -175,10 +179,10 @@ def bench_train(cfg: RecoverflyConfig, console: Console | None = None, epochs: i
         import numpy as np
 
         episodes = [episodes[i] for i in np.random.default_rng(0).permutation(len(episodes))]
-    console.print(f"tasks          {len(episodes)} train tasks in {len({ep.scene for ep in episodes})} scene(s), in turn")
-    policy = build_initial_policy(cfg, episodes)
-    if cfg.ppo.finetune == "lora":
-        enable_lora(policy, cfg.policy.lora)
+    policy = load_policy(policy_dir, cfg) if policy_dir else build_initial_policy(cfg, episodes)
+    prepare_finetune(policy, cfg)
+    console.print(f"tasks          {len(episodes)} train tasks in {len({ep.scene for ep in episodes})} scene(s), in turn; "
+                  f"{'the policy of ' + policy_dir if policy_dir else 'a fresh policy'}")
     queue = iter(range(10**9))
 
     def next_task():

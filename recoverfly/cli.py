@@ -402,13 +402,17 @@ def bench_evaluate_cmd(
 def bench_train_cmd(config: Optional[str] = ConfigOpt, set_: Optional[list[str]] = SetOpt,
                     tasks: str = typer.Option("all", "--tasks", metavar="all|first",
                                               help="all: the train split's tasks in a seeded shuffle, over all its "
-                                                   "scenes, as a stage draws them; first: its first 64 (one scene)")) -> None:
+                                                   "scenes, as a stage draws them; first: its first 64 (one scene)"),
+                    policy: Optional[str] = typer.Option(None, "--policy", metavar="DIR",
+                                                         help="a policy checkpoint to start from, as train --init "
+                                                              "(its episodes last as a stage's); default: a fresh, "
+                                                              "untrained policy")) -> None:
     """Rollout env-steps/s, PPO update tokens/s and where the time goes."""
     from recoverfly.bench import BENCH_TRAIN_TASKS, bench_train
 
     if tasks not in BENCH_TRAIN_TASKS:
         raise UserError(f"--tasks {tasks!r}: expected one of {', '.join(BENCH_TRAIN_TASKS)}")
-    bench_train(_load(config, set_), tasks=tasks)
+    bench_train(_load(config, set_), tasks=tasks, policy_dir=policy)
 
 
 @bench_app.command("pretrain")

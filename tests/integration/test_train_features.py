@@ -100,6 +100,20 @@ def test_bench_train_prints_speeds_and_time_shares(tiny_run):
     assert int(drawn.group(2)) > 1  # the slots move between scenes, as a stage's do
 
 
+def test_bench_train_starts_from_a_policy_checkpoint_as_train_init_does(tiny_run, tmp_path):
+    from recoverfly.config import load_config
+
+    overrides, _ = tiny_run
+    init = load_config("tiny", overrides).run_dir / "init" / "policy"
+    res = runner.invoke(app, ["bench", "train", "-c", "tiny", "--tasks", "first", "--policy", str(init),
+                              *sets(overrides)])
+    assert res.exit_code == 0, res.output
+    assert re.search(r"^rollout\s+\d+ env steps/s", res.stdout, re.M), res.stdout
+    missing = runner.invoke(app, ["bench", "train", "-c", "tiny", "--policy", str(tmp_path / "none"), *sets(overrides)])
+    assert missing.exit_code == 2 and "Traceback" not in missing.output
+    assert str(tmp_path / "none") in missing.output and len(missing.output.strip().splitlines()) == 1
+
+
 def test_bench_train_refuses_an_unknown_task_draw_in_one_line():
     res = runner.invoke(app, ["bench", "train", "-c", "tiny", "--tasks", "some"])
     assert res.exit_code == 2
