@@ -3,10 +3,11 @@
 Building a scene's world costs ~0.1 s and ~30 MiB on `default` (a PyBullet client and its
 bodies), against ~6 ms for an env step. Each slot keeps the world of its current scene; the
 slots of one process share one pool (`run.idle_worlds` worlds at most), so a slot that moves to
-a scene another slot left takes that world instead of building one (issue 12: an evaluation
-of `default`'s test splits built a world for 251 of its 602 episodes with one world per slot).
-A world's history never changes an episode's result (the objects are placed afresh at every
-reset; `tests/eval/test_runner_scenes.py`), so neither does which world a slot gets.
+a scene another slot left takes that world instead of building one (issue 12: three rollout
+epochs of a `default` stage over the train split's 19 scenes built 78 worlds with one world
+per slot, 35 with the pool). A world's history never changes an episode's result (the objects
+are placed afresh at every reset; `tests/sim/test_world_pool.py`,
+`tests/eval/test_runner_scenes.py`), so neither does which world a slot gets.
 """
 
 from __future__ import annotations
