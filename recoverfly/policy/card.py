@@ -57,7 +57,9 @@ def _metrics_lines(metrics: dict) -> list[str]:
     return lines
 
 
-def card_text(directory: Path) -> str:
+def card_text(directory: Path, name: str | None = None) -> str:
+    """The card of the checkpoint in `directory`; `name`: the directory it will have (a checkpoint
+    is written under a temporary name, then renamed), shown in the loading example."""
     d = Path(directory)
     meta = _read(d / "policy.json") or {}
     extra = _read(d / "extra.json") or {}
@@ -78,7 +80,7 @@ def card_text(directory: Path) -> str:
         "tokens (forward, vertical, yaw; 99 bins each), an optional LAND token and EOS. "
         "A small-scale research artefact, not a TravelUAV/OpenVLA-7B model.", "",
         "## Load it", "", "```python", "import recoverfly", "",
-        f"policy = recoverfly.load_policy({str(d.name)!r})  # the directory; its config.yaml is used", "```", "",
+        f"policy = recoverfly.load_policy({name or d.name!r})  # the directory; its config.yaml is used", "```", "",
         "The language model alone is a standard Hugging Face model directory:", "", "```python",
         "from transformers import AutoModelForCausalLM, AutoTokenizer", "",
         "lm = AutoModelForCausalLM.from_pretrained(DIR)", "tokenizer = AutoTokenizer.from_pretrained(DIR)  # action tokens included",
@@ -118,9 +120,9 @@ def card_text(directory: Path) -> str:
     return "\n".join(out)
 
 
-def write_card(directory: str | Path) -> Path:
+def write_card(directory: str | Path, name: str | None = None) -> Path:
     path = Path(directory) / CARD_FILE
-    write_text(path, card_text(Path(directory)), if_changed=True)
+    write_text(path, card_text(Path(directory), name), if_changed=True)
     return path
 
 

@@ -130,7 +130,7 @@ def save_policy(policy: VlaPolicy, directory: str | Path, extra: dict[str, Any] 
         _write_json(tmp / "extra.json", extra or {})
         if config is not None:
             config.save(tmp)
-        write_card(tmp)
+        write_card(tmp, final.name)
         files = sorted(p.name for p in tmp.iterdir())
         _write_json(tmp / "manifest.json", {"format": FORMAT, "files": files})
     return final

@@ -22,6 +22,7 @@ def test_round_trip_identical_actions(policy, cfg, tmp_path):
             "value_head.safetensors", "grammar.json", "policy.json", "extra.json", "README.md", "manifest.json"} <= names
     assert "adapter" not in names  # no adapter: nothing to save
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp dirs left
+    assert "load_policy('init')" in (path / "README.md").read_text()  # the card names the final directory
     back = load_policy(path, cfg)
     after = act(back, build_inputs(back, make_obs(6, seed=1)), greedy=True)
     assert torch.equal(before.tokens, after.tokens) and torch.equal(before.values, after.values)
