@@ -29,12 +29,23 @@ class DistContext:
         return self.world_size > 1
 
     def all_reduce_grads(self, params) -> None:
+        """Average the gradients over the ranks: one all-reduce of one flat buffer per dtype and
+        device per optimizer step, as DDP's buckets do, instead of one per parameter tensor (a
+        big backbone's LoRA has hundreds; each collective pays its latency). The values are the
+        per-tensor sums, divided as before (`tests/rl/test_distributed.py`). On 2 CPU cores with
+        `default`'s dozen tensors it made no measurable difference."""
         if not self.enabled:
             return
+        buckets: dict[tuple, list[torch.Tensor]] = {}
         for p in params:
             if p.grad is not None:
-                dist.all_reduce(p.grad, op=dist.ReduceOp.SUM)
-                p.grad /= self.world_size
+                buckets.setdefault((p.grad.dtype, p.grad.device), []).append(p.grad)
+        for grads in buckets.values():
+            flat = torch.cat([g.reshape(-1) for g in grads])
+            dist.all_reduce(flat, op=dist.ReduceOp.SUM)
+            flat /= self.world_size
+            for g, part in zip(grads, flat.split([g.numel() for g in grads]), strict=True):
+                g.copy_(part.view_as(g))
 
     def gather(self, obj) -> list:
         """Every rank's object, in rank order (a one-element list without torchrun)."""
