@@ -33,7 +33,7 @@ class DistContext:
         device per optimizer step, as DDP's buckets do, instead of one per parameter tensor (a
         big backbone's LoRA has hundreds; each collective pays its latency). The values are the
         per-tensor sums, divided as before (`tests/rl/test_distributed.py`). On 2 CPU cores with
-        `default`'s dozen tensors it made no measurable difference."""
+        `default`'s 32 tensors it made no measurable difference."""
         if not self.enabled:
             return
         buckets: dict[tuple, list[torch.Tensor]] = {}
