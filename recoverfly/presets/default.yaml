@@ -56,7 +56,7 @@ ppo:
   update_epochs: 4
   reference_pass: rollout
   num_envs: 16
-  pipeline_stages: 1  # lockstep: on 2 cores two stages buy nothing (README, issue 12)
+  pipeline_stages: 1  # lockstep: on 2 cores two stages buy nothing (docs/PERFORMANCE.md, "Pipeline stages")
   policy_lr: 1.0e-3
   value_lr: 1.0e-3
 replay:
