@@ -45,6 +45,7 @@ def _root(
 
 
 PRESETS = sorted(p.stem for p in (Path(__file__).parent / "presets").glob("*.yaml"))  # without importing config
+STUDY_NAMES = sorted(p.stem for p in (Path(__file__).parent / "presets" / "studies").glob("*.yaml"))
 ConfigOpt = typer.Option(None, "-c", "--config", metavar=f"[{'|'.join(PRESETS)}|PATH]",
                          help="preset name or YAML path (default: default)")
 SetOpt = typer.Option(None, "--set", help="override: section.key=value (repeatable)")
@@ -307,7 +308,7 @@ def pipeline_cmd(
 @app.command("study")
 @user_errors
 def study_cmd(
-    study: str = typer.Option(..., "--study", metavar="[ablations|sampling|ppo|val_sweep]", help="which study (recoverfly/presets/studies)"),
+    study: str = typer.Option(..., "--study", metavar=f"[{'|'.join(STUDY_NAMES)}]", help="which study (recoverfly/presets/studies)"),
     config: Optional[str] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
     seeds: Optional[str] = typer.Option(None, "--seeds", help="evaluation seeds"),
@@ -326,7 +327,7 @@ def study_cmd(
 @app.command("report")
 @user_errors
 def report_cmd(
-    kind: str = typer.Argument(..., metavar="[main|ablations|sampling|replay|ppo|all]", help="which report"),
+    kind: str = typer.Argument(..., metavar="[main|ablations|sampling|replay|ppo|sweep|all]", help="which report"),
     run_dirs: Optional[list[Path]] = typer.Argument(None, help="run or study directories"),
     config: Optional[str] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
@@ -400,7 +401,7 @@ def bench_evaluate_cmd(
 @bench_app.command("train")
 @user_errors
 def bench_train_cmd(config: Optional[str] = ConfigOpt, set_: Optional[list[str]] = SetOpt,
-                    tasks: str = typer.Option("all", "--tasks", metavar="all|first",
+                    tasks: str = typer.Option("all", "--tasks", metavar="[all|first]",
                                               help="all: the train split's tasks in a seeded shuffle, over all its "
                                                    "scenes, as a stage draws them; first: its first 64 (one scene)"),
                     policy: Optional[str] = typer.Option(None, "--policy", metavar="DIR",

@@ -30,7 +30,23 @@ CONFIG_FILE = "config.yaml"  # the resolved config, saved in every output direct
 # Keys that change only how a result is computed, not what (section -> keys): like the thread
 # count they change floating-point rounding, so no hash holds them and outputs made at another
 # value stay fresh (valid, not bit-identical).
-ROUNDING_KEYS = {"policy": ("last_layer_rows",)}
+ROUNDING_KEYS = {"policy": ("last_layer_rows",), "ppo": ("prefix_cache",)}
+# Keys added after results were published, at the value that reproduces what those results were
+# made with (section -> dotted key -> value): at that value they stay out of the hashes, so the
+# outputs made before the key existed stay fresh; any other value counts.
+ADDED_AT = {"policy": {"lora.layers": None}}
+
+
+_ABSENT = object()
+
+
+def _pop(section: dict, dotted: str, only_if: Any = _ABSENT) -> None:
+    """Remove a (dotted, nested) key from a section's dict, or only while it holds `only_if`."""
+    *parents, key = dotted.split(".")
+    for parent in parents:
+        section = section[parent]
+    if only_if is _ABSENT or section.get(key, only_if) == only_if:
+        section.pop(key, None)
 
 
 class RunConfig(Section):
@@ -122,18 +138,21 @@ class RecoverflyConfig(Section):
         """Stable hash of some sections: the key that decides whether an output is stale.
 
         Where things live and how they run (run.dir, data.dir, threads, workers, device,
-        `ROUNDING_KEYS`) are left out: only `run.seed` counts from `run`. Workers never change
+        `ROUNDING_KEYS`, `ADDED_AT` at its value) are left out: only `run.seed` counts from `run`. Workers never change
         results; the thread count, the device and `policy.last_layer_rows` change floating-point
         rounding, so results made with another are valid but not bit-identical (README,
         "Determinism and resuming"). `without`: keys of a section that the output does not
-        depend on (a section -> its left-out keys).
+        depend on (a section -> its left-out keys, dotted for nested ones: `lora.layers`).
         """
         raw = self.to_dict()
         raw["run"] = {"seed": raw["run"]["seed"]}
         raw["data"].pop("dir", None)
         for name, keys in [*ROUNDING_KEYS.items(), *(without or {}).items()]:
             for key in keys:
-                raw[name].pop(key)
+                _pop(raw[name], key)
+        for name, added in ADDED_AT.items():
+            for key, value in added.items():
+                _pop(raw[name], key, only_if=value)
         payload = {name: raw[name] for name in sections}
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 

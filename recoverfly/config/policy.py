@@ -47,6 +47,10 @@ class LoraConfig(Section):
         ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"),
         description="names of the language model's linear layers to adapt, or all-linear; when the default names "
                     "match none (e.g. GPT-2), peft's defaults for the architecture are used")
+    layers: int | None = Field(
+        None, ge=1, description="adapt the language model's last N decoder layers only (peft `layers_to_transform`); "
+                                "the frozen layers below are then computed once per rollout in a PPO update "
+                                "(`ppo.prefix_cache`); None: every layer")
 
 
 class PolicyConfig(Section):

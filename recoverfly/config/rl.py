@@ -41,6 +41,10 @@ class PPOConfig(Section):
     visual_cache: bool = Field(
         True, description="the update reuses the rollout's visual tokens while the vision encoder is frozen "
         "(LoRA); bit-identical to encoding the images again")
+    prefix_cache: bool = Field(
+        True, description="with `policy.lora.layers`, the hidden states entering the first adapted layer are computed "
+        "once per rollout epoch and every micro-batch of every pass starts there; the same mathematics in "
+        "other rounding (in no hash)")
     critic_warmup_epochs: int = Field(0, ge=0, description="first rollout epochs of a stage that train the value "
                                                           "head only (the policy is not updated); 0: none")
     num_envs: int = Field(8, ge=1)

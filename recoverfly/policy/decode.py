@@ -210,21 +210,35 @@ def state_values(policy: VlaPolicy, inputs: PolicyInputs) -> torch.Tensor:
         return policy.value(h)
 
 
-def evaluate_actions(policy: VlaPolicy, inputs: PolicyInputs, tokens: torch.Tensor, mask: torch.Tensor,
-                     temperature: float = 1.0, visual: torch.Tensor | None = None) -> EvalOutput:
+def teacher_forced_sequence(policy: VlaPolicy, inputs: PolicyInputs, tokens: torch.Tensor,
+                            visual: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """[visual][padded prompt][the first three action tokens] embeddings and their attention
+    mask: the sequence whose last `N_DECISIONS` positions predict the decisions."""
+    embeds, am = prefix_embeddings(policy, inputs, visual)
+    b = embeds.shape[0]
+    seq = torch.cat([embeds, policy.embed_tokens(tokens[:, : N_DECISIONS - 1])], 1)
+    return seq, torch.cat([am, torch.ones(b, N_DECISIONS - 1, dtype=am.dtype, device=am.device)], 1)
+
+
+def evaluate_actions(policy: VlaPolicy, inputs: PolicyInputs | None, tokens: torch.Tensor, mask: torch.Tensor,
+                     temperature: float = 1.0, visual: torch.Tensor | None = None, prefix=None) -> EvalOutput:
     """Teacher-forced log-probs, entropies, values and full action distributions (with grad).
-    `visual`: the inputs' visual tokens from before (e.g. `ActOutput.visual`), else computed."""
+    `visual`: the inputs' visual tokens from before (e.g. `ActOutput.visual`), else computed.
+    `prefix` (`policy.prefix_cache.Prefix`): the hidden states entering the first trained decoder
+    layer, computed before; the forward starts there and `inputs` are not read."""
     g = policy.grammar
     with eval_mode(policy), policy.precision():
-        embeds, am = prefix_embeddings(policy, inputs, visual)
-        b = embeds.shape[0]
-        seq = torch.cat([embeds, policy.embed_tokens(tokens[:, : N_DECISIONS - 1])], 1)
-        am = torch.cat([am, torch.ones(b, N_DECISIONS - 1, dtype=am.dtype, device=am.device)], 1)
-        hidden = final_hidden(policy, policy.decoder(), seq, am, position_ids_from_mask(am), N_DECISIONS)
+        if prefix is not None:
+            hidden = read_rows_forward(policy.decoder(), prefix.hidden, prefix.mask, position_ids_from_mask(prefix.mask),
+                                       N_DECISIONS, first=prefix.first)
+        else:
+            seq, am = teacher_forced_sequence(policy, inputs, tokens, visual)
+            hidden = final_hidden(policy, policy.decoder(), seq, am, position_ids_from_mask(am), N_DECISIONS)
+        b = hidden.shape[0]
         values = policy.value(hidden[:, 0])
         allowed = policy.position_masks[:N_DECISIONS].unsqueeze(0).expand(b, -1, -1)
         logp = masked_log_probs(policy.action_logits(hidden), allowed, temperature)
-        tail_logp, tail_allowed = _forced_tail(b, g, embeds.device)
+        tail_logp, tail_allowed = _forced_tail(b, g, hidden.device)
         log_dists = torch.cat([logp, tail_logp], 1)
         allowed = torch.cat([allowed, tail_allowed], 1)
         idx = g.action_index(tokens)

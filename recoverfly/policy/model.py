@@ -338,6 +338,19 @@ def lora_targets(model: nn.Module, lora_cfg: LoraConfig, vlm: bool) -> list[str]
     return [n for n, leaf in layers.items() if leaf in names]
 
 
+def adapted_layers(model: nn.Module, lora_cfg: LoraConfig) -> list[int] | None:
+    """peft `layers_to_transform` for `policy.lora.layers`: the indices of the language model's
+    last N decoder layers (None: every layer). More layers than the model has is one line."""
+    if lora_cfg.layers is None:
+        return None
+    from recoverfly.errors import ConfigError
+
+    count = model.config.get_text_config().num_hidden_layers
+    if lora_cfg.layers > count:
+        raise ConfigError(f"policy.lora.layers is {lora_cfg.layers}, but the language model has {count} decoder layers")
+    return list(range(count - lora_cfg.layers, count))
+
+
 def enable_lora(policy: VlaPolicy, lora_cfg: LoraConfig) -> VlaPolicy:
     """Wrap the backbone with a fresh zero-init LoRA; freeze everything but adapter + value head."""
     from peft import LoraConfig as PeftLoraConfig
@@ -348,6 +361,7 @@ def enable_lora(policy: VlaPolicy, lora_cfg: LoraConfig) -> VlaPolicy:
     peft_cfg = PeftLoraConfig(
         r=lora_cfg.r, lora_alpha=lora_cfg.alpha, lora_dropout=lora_cfg.dropout,
         target_modules=lora_targets(policy.backbone, lora_cfg, policy.is_vlm), bias="none", init_lora_weights=True,
+        layers_to_transform=adapted_layers(policy.backbone, lora_cfg),
     )
     policy.peft_model = get_peft_model(policy.backbone, peft_cfg)  # injects layers into policy.backbone in place
     policy.lora_cfg = lora_cfg

@@ -50,21 +50,39 @@ def unsupported_reason(decoder: nn.Module) -> str | None:
 
 
 def read_rows_forward(decoder: nn.Module, embeds: torch.Tensor, mask: torch.Tensor, position_ids: torch.Tensor,
-                      read: int, cache=None) -> torch.Tensor:
+                      read: int, cache=None, first: int = 0) -> torch.Tensor:
     """The final (normed) hidden states of the last `read` positions, [B, read, hidden], as
-    `decoder(...).last_hidden_state[:, -read:]` (with `cache`, filled as that call fills it)."""
-    causal = create_causal_mask(decoder.config, embeds, mask, cache, position_ids)  # the model's own mask
-    position_embeddings = decoder.rotary_emb(embeds, position_ids=position_ids)
-    hidden = embeds
-    for layer in decoder.layers[:-1]:
-        hidden = layer(hidden, attention_mask=causal, position_embeddings=position_embeddings,
-                       position_ids=position_ids, cache=cache, use_cache=cache is not None)
+    `decoder(...).last_hidden_state[:, -read:]` (with `cache`, filled as that call fills it).
+    `first`: `embeds` are the hidden states entering that layer (`layers_forward` of the layers
+    below, computed before: `policy/prefix_cache.py`)."""
+    causal, position_embeddings = _layer_inputs(decoder, embeds, mask, position_ids, cache)
+    hidden = _run(decoder.layers[first:-1], embeds, causal, position_embeddings, position_ids, cache)
     last = decoder.layers[-1]
     if getattr(last, "gradient_checkpointing", False) and last.training and torch.is_grad_enabled():
         rows = checkpoint(_last_layer, last, hidden, causal, position_embeddings, read, cache, use_reentrant=False)
     else:
         rows = _last_layer(last, hidden, causal, position_embeddings, read, cache)
     return decoder.norm(rows)
+
+
+def layers_forward(decoder: nn.Module, embeds: torch.Tensor, mask: torch.Tensor, position_ids: torch.Tensor,
+                   stop: int) -> torch.Tensor:
+    """The hidden states leaving decoder layer `stop - 1` (entering layer `stop`), [B, L, hidden]."""
+    causal, position_embeddings = _layer_inputs(decoder, embeds, mask, position_ids, None)
+    return _run(decoder.layers[:stop], embeds, causal, position_embeddings, position_ids, None)
+
+
+def _layer_inputs(decoder: nn.Module, hidden: torch.Tensor, mask: torch.Tensor, position_ids: torch.Tensor, cache):
+    """The model's own causal mask (`create_causal_mask`) and rotary embeddings for a forward."""
+    causal = create_causal_mask(decoder.config, hidden, mask, cache, position_ids)
+    return causal, decoder.rotary_emb(hidden, position_ids=position_ids)
+
+
+def _run(layers, hidden: torch.Tensor, causal, position_embeddings, position_ids: torch.Tensor, cache) -> torch.Tensor:
+    for layer in layers:
+        hidden = layer(hidden, attention_mask=causal, position_embeddings=position_embeddings,
+                       position_ids=position_ids, cache=cache, use_cache=cache is not None)
+    return hidden
 
 
 def _last_layer(layer: nn.Module, hidden: torch.Tensor, causal: torch.Tensor | None, position_embeddings,

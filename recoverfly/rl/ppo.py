@@ -16,7 +16,9 @@ Work done once per rollout instead of per micro-batch: the frozen reference's di
 (`ppo.reference_pass: rollout`; they cannot change during the update, but rows batched with
 other rows round differently, so tiny/default keep `micro_batch`), and, while the vision
 encoder is frozen, the visual tokens, taken from the rollout (`ppo.visual_cache`,
-bit-identical: the encoder's per-sample results do not depend on the batch).
+bit-identical: the encoder's per-sample results do not depend on the batch), and, with the
+adapter on the last decoder layers only (`policy.lora.layers`), the frozen layers below it
+(`ppo.prefix_cache`, `policy/prefix_cache.py`; other rounding).
 """
 
 from __future__ import annotations
@@ -79,6 +81,7 @@ def ppo_update(
     is not updated, so it stays equal to its reference (KL 0, not recomputed).
     """
     from recoverfly.policy.decode import evaluate_actions
+    from recoverfly.policy.prefix_cache import PrefixCache, first_trained_layer
     from recoverfly.rl.losses import (clipped_value_loss, exact_kl, explained_variance, masked_step_mean,
                                       ppo_policy_loss)
     from recoverfly.rl.optim import split_params
@@ -99,12 +102,27 @@ def ppo_update(
     def visual(idx_cpu):
         return None if cached_visual is None else cached_visual[idx_cpu].to(dev)
 
+    first = first_trained_layer(policy) if p.prefix_cache and n else None
+    prefixes = None if first is None else PrefixCache(
+        policy, first, ((buffer.policy_inputs(policy, rows), tokens[rows.to(dev)], visual(rows))
+                        for rows in torch.arange(n).split(micro_batch)), policy.num_visual_tokens)
+
+    def forward_inputs(idx_cpu):
+        """A micro-batch's (inputs, visual tokens, prefix): the prefix alone when it is cached."""
+        if prefixes is not None:
+            return None, None, prefixes.rows(idx_cpu.to(dev))
+        return buffer.policy_inputs(policy, idx_cpu), visual(idx_cpu), None
+
+    def reference_batch(idx_cpu):
+        inputs, vis, prefix = forward_inputs(idx_cpu)
+        idx = idx_cpu.to(dev)
+        return inputs, tokens[idx], masks[idx], vis, prefix
+
     ref_all = None
     if reference is not None and not value_only and p.reference_pass == "rollout":
         with torch.no_grad():
-            ref_all = torch.cat(reference.many(
-                (buffer.policy_inputs(policy, rows), tokens[rows.to(dev)], masks[rows.to(dev)], visual(rows))
-                for rows in torch.arange(n).split(micro_batch))) if n else None
+            ref_all = torch.cat(reference.many(reference_batch(rows) for rows in torch.arange(n).split(micro_batch))) \
+                if n else None
     sums: dict[str, float] = defaultdict(float)
     micro_count = steps = 0
     lrs = loop.lrs()  # the learning rates of the update's first optimizer step
@@ -114,9 +132,9 @@ def ppo_update(
         step_size = sum(len(m) for m in micro_batches)
         for idx_cpu in micro_batches:
             idx = idx_cpu.to(dev)
-            inputs = buffer.policy_inputs(policy, idx_cpu)
-            vis = visual(idx_cpu)
-            out = evaluate_actions(policy, inputs, tokens[idx], masks[idx], temperature=p.temperature, visual=vis)
+            inputs, vis, prefix = forward_inputs(idx_cpu)
+            out = evaluate_actions(policy, inputs, tokens[idx], masks[idx], temperature=p.temperature, visual=vis,
+                                   prefix=prefix)
             policy_loss, stats = ppo_policy_loss(p.level, out.logprobs, old_logp[idx], advantages[idx], masks[idx], p.clip)
             value_loss = clipped_value_loss(out.values, old_values[idx], returns[idx], p.value_clip)
             if reference is not None and not value_only:
@@ -124,7 +142,7 @@ def ppo_update(
                     ref_dists = ref_all[idx]
                 else:
                     with torch.no_grad():
-                        ref_dists = reference(inputs, tokens[idx], masks[idx], visual=vis)
+                        ref_dists = reference(inputs, tokens[idx], masks[idx], visual=vis, prefix=prefix)
                 kl = exact_kl(out.log_dists, ref_dists, masks[idx])
             else:
                 kl = torch.zeros(())

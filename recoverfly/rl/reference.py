@@ -20,7 +20,8 @@ class Reference:
     """The frozen reference's log-distributions over the valid action tokens: `ref(inputs,
     tokens, mask, visual=None)`, `visual` the policy's visual tokens of the inputs when its
     vision encoder is frozen (the adapter-disabled reference shares it; a full fine-tune's
-    frozen copy encodes the images itself). `many` runs several batches in one switch to the
+    frozen copy encodes the images itself), `prefix` the shared policy's cached frozen layers
+    (`policy/prefix_cache.py`: the reference differs in the adapter only). `many` runs several batches in one switch to the
     reference (disabling a peft adapter walks every module: ~2.4 ms a switch on `default`)."""
 
     def __init__(self, policy, cfg: RecoverflyConfig) -> None:
@@ -36,12 +37,14 @@ class Reference:
     def _mode(self) -> contextlib.AbstractContextManager:
         return self.model.reference_mode() if self.shared else contextlib.nullcontext()
 
-    def _dists(self, inputs, tokens, mask, visual=None) -> torch.Tensor:
+    def _dists(self, inputs, tokens, mask, visual=None, prefix=None) -> torch.Tensor:
+        if prefix is not None and not self.shared:
+            raise ValueError("a cached prefix is the shared policy's: a full fine-tune's frozen copy reads the inputs")
         return evaluate_actions(self.model, inputs, tokens, mask, temperature=self.temperature,
-                                visual=visual if self.shared else None).log_dists
+                                visual=visual if self.shared else None, prefix=prefix).log_dists
 
-    def __call__(self, inputs, tokens, mask, visual=None) -> torch.Tensor:
-        return self.many([(inputs, tokens, mask, visual)])[0]
+    def __call__(self, inputs, tokens, mask, visual=None, prefix=None) -> torch.Tensor:
+        return self.many([(inputs, tokens, mask, visual, prefix)])[0]
 
     def many(self, batches: Iterable[tuple]) -> list[torch.Tensor]:
         """`[ref(*batch) for batch in batches]`, switched to the reference once."""

@@ -55,7 +55,12 @@ TEST_SIZE_KEYS = {"data": ("test_seen", "test_unseen_map", "test_unseen_object")
 
 
 def pretrain_hash(cfg: RecoverflyConfig) -> str:
-    return cfg.section_hash(*PRETRAIN_SECTIONS, without=TEST_SIZE_KEYS)
+    """Behaviour cloning of the full model places no adapter: `policy.lora.layers` (where RL's
+    adapter goes) is then left out, so RL variants that differ in it share one initial policy."""
+    without = dict(TEST_SIZE_KEYS)
+    if cfg.bc.train == "full":
+        without["policy"] = ("lora.layers",)
+    return cfg.section_hash(*PRETRAIN_SECTIONS, without=without)
 
 
 def stage_hash(cfg: RecoverflyConfig) -> str:

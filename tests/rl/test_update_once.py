@@ -36,9 +36,9 @@ def test_the_reference_runs_once_per_rollout(tmp_path, mode, passes):
         def __init__(self, ref):
             self.ref = ref
 
-        def __call__(self, inputs, tokens, mask, visual=None):
+        def __call__(self, inputs, tokens, mask, visual=None, prefix=None):
             rows.append(len(inputs))
-            return self.ref(inputs, tokens, mask, visual=visual)
+            return self.ref(inputs, tokens, mask, visual=visual, prefix=prefix)
 
         def many(self, batches):
             batches = list(batches)
