@@ -43,8 +43,8 @@ def test_version_and_python_m():
 @pytest.mark.parametrize("command, choices", [
     (["evaluate"], ["seen|unseen-map", "expert|random|fixed|DIR", "default|earlier_semantics|paper", "tiny|PATH]"]),
     (["train"], ["[1|2]"]),
-    (["study"], ["ablations|sampling|ppo|val_sweep"]),
-    (["report"], ["main|ablations|sampling|replay|ppo|all"]),
+    (["study"], ["ablations|ppo|sampling|val_lora_layers|val_select|val_sweep"]),
+    (["report"], ["main|ablations|sampling|replay|ppo|sweep|all"]),
 ])
 def test_help_lists_the_choices(command, choices):
     res = runner.invoke(app, [*command, "--help"], env={"COLUMNS": "250", "TERMINAL_WIDTH": "250"})

@@ -31,12 +31,18 @@ def test_round_trip_identical_actions(policy, cfg, tmp_path):
     assert read_extra(path) == {"stage": "again"}
 
 
-def test_round_trip_with_live_adapter(policy, cfg, tmp_path):
-    enable_lora(policy, cfg.policy.lora)
+def _live_adapter(policy, lora_cfg):
+    """A fresh adapter moved away from zero, so the adapted policy differs from its base."""
+    enable_lora(policy, lora_cfg)
     with torch.no_grad():
         for n, p in policy.named_parameters():
             if "lora_B" in n:
                 p.normal_(0, 0.3)
+    return policy
+
+
+def test_round_trip_with_live_adapter(policy, cfg, tmp_path):
+    _live_adapter(policy, cfg.policy.lora)
     inputs = build_inputs(policy, make_obs(4, seed=2))
     before = act(policy, inputs, greedy=True)
     with policy.reference_mode():
@@ -88,3 +94,15 @@ def test_backbone_path_loads_a_local_causal_lm(tmp_path):
 def test_grammar_json_records_the_codec(policy, tmp_path):
     data = json.loads((save_policy(policy, tmp_path / "ck") / "grammar.json").read_text())
     assert data["n_bins"] == 99 and data["forward"] == [0.0, 5.0] and data["decision_positions"] == [0, 1, 2, 3]
+
+
+def test_an_adapter_on_the_last_layer_comes_back_there(tmp_path):
+    """`policy.lora.layers` is saved with the adapter: the loaded policy adapts the same layer
+    and acts the same, whatever the config it is loaded with says."""
+    cfg = load_config("default", {**TINY, "policy.backbone.num_layers": 2, "policy.lora.layers": 1})
+    policy = _live_adapter(build_policy(cfg, TEXTS, seed=0), cfg.policy.lora)
+    inputs = build_inputs(policy, make_obs(4, seed=2))
+    before = act(policy, inputs, greedy=True)
+    back = load_policy(save_policy(policy, tmp_path / "stage1"), load_config("default", {**TINY, "policy.backbone.num_layers": 2}))
+    assert {n.split(".layers.")[1].split(".")[0] for n, _ in back.named_parameters() if "lora_" in n} == {"1"}
+    assert torch.equal(act(back, inputs, greedy=True).logprobs, before.logprobs)

@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import pytest
 import torch
-from ppo_fixtures import TINY, PROMPTS, sampled_buffer, train_loop
+from ppo_fixtures import TINY, lora_policy, sampled_buffer, train_loop
 
 from recoverfly.config import load_config
 from recoverfly.errors import ConfigError
 from recoverfly.policy import prefix_cache
-from recoverfly.policy.model import build_policy, enable_lora
 from recoverfly.policy.prefix_cache import first_trained_layer
 from recoverfly.rl import log_keys as K
 from recoverfly.rl.ppo import ppo_update
@@ -20,19 +19,11 @@ TWO_LAYERS = {**TINY, "policy.backbone.num_layers": 2, "policy.last_layer_rows":
 
 
 def _cfg(**overrides):
-    return load_config("default", {**TWO_LAYERS, "ppo.update_epochs": 2, "ppo.rollout_batch": 48,
+    return load_config("default", {**TWO_LAYERS, "policy.lora.layers": None, "ppo.update_epochs": 2, "ppo.rollout_batch": 48,
                                    "ppo.global_batch": 16, "ppo.micro_batch": 8, **overrides})
 
 
-def _policy(cfg):
-    torch.manual_seed(0)
-    policy = build_policy(cfg, PROMPTS, seed=0)
-    enable_lora(policy, cfg.policy.lora)
-    with torch.no_grad():  # an adapter that moves the policy away from its reference
-        for name, p in policy.named_parameters():
-            if "lora_B" in name:
-                p.normal_(0, 0.05)
-    return policy
+_policy = lora_policy  # a seeded policy whose adapter moves it away from its reference
 
 
 def _update(cfg, tmp_path):
@@ -94,14 +85,17 @@ def test_the_keys_leave_published_hashes_as_they_were():
     import json
     from pathlib import Path
 
-    from recoverfly.rl.run_dir import pretrain_hash, stage_hash
+    from recoverfly.rl.run_dir import STAGE_SECTIONS, TEST_SIZE_KEYS, pretrain_hash, stage_hash
 
     meta = json.loads((Path(__file__).parents[2] / "docs/results/default/init/train_meta.json").read_text())
     default = load_config("default")
-    last = load_config("default", {"policy.lora.layers": 1})
-    assert pretrain_hash(default) == pretrain_hash(last) == meta["config"]
-    assert stage_hash(last) != stage_hash(default)
+    assert default.policy.lora.layers == 1
+    every = load_config("default", {"policy.lora.layers": None})
+    assert pretrain_hash(default) == pretrain_hash(every) == meta["config"]
+    assert stage_hash(every) != stage_hash(default)
     assert stage_hash(load_config("default", {"ppo.prefix_cache": False})) == stage_hash(default)
+    # at every layer the key is in no hash: the hash of a config from before the key existed
+    assert stage_hash(every) == every.section_hash(*STAGE_SECTIONS, without={**TEST_SIZE_KEYS, "policy": ("lora.layers",)})
     lora_bc = {"bc.train": "lora"}
     assert pretrain_hash(load_config("default", {**lora_bc, "policy.lora.layers": 1})) != \
-        pretrain_hash(load_config("default", lora_bc))
+        pretrain_hash(load_config("default", {**lora_bc, "policy.lora.layers": None}))
