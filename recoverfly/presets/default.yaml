@@ -32,6 +32,15 @@ policy:
   # behaviour cloning 29% fewer. The same mathematics in other rounding; the committed initial
   # policy was made with `all` and stays fresh (no hash holds the key).
   last_layer_rows: auto
+  # RL's adapter on the last decoder layer only (issue 12): the layer below is frozen, so a PPO
+  # update computes it once per rollout epoch (`ppo.prefix_cache`) and its 4 passes run the last
+  # layer alone: 148 -> 40 MFLOP per transition, the update 2.0-2.7x as fast. Chosen on val
+  # (`recoverfly study --study val_lora_layers`, 3 training seeds): 37.50 val SR on both layers
+  # and on the last one, paired difference +0.00 [-5.28, +5.28]. On test, measured afterwards:
+  # -1.77 [-4.38, +0.83] pp SR on the mean, -4.46 on Seen, +5.27 m NE (README, "Where the
+  # adapter goes, on test"); `null` puts the adapter on every layer.
+  lora:
+    layers: 1
 bc:
   epochs: 8
   augment: true        # corrective states (the TravelUAV-DA analogue): +14 pp seen SR in our runs

@@ -6,6 +6,8 @@
 base: default
 policy:
   last_layer_rows: all
+  lora:
+    layers: null        # RL's adapter on every decoder layer, as those results were trained
 eval:
   far_stop: end         # the paper's episode rules
   away_rule: paper

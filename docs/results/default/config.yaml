@@ -11,6 +11,7 @@ run:
   threads: null
   num_workers: 0
   jobs: 1
+  idle_worlds: 16
   tensorboard: false
 sim:
   image_size: 64
@@ -165,6 +166,7 @@ policy:
     - gate_proj
     - up_proj
     - down_proj
+    layers: 1
   value_hidden: 64
   value_detach: true
   attn_implementation: sdpa
@@ -195,6 +197,7 @@ ppo:
   update_epochs: 4
   reference_pass: rollout
   visual_cache: true
+  prefix_cache: true
   critic_warmup_epochs: 0
   num_envs: 16
   pipeline_stages: 1
