@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
+import re
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -358,10 +359,18 @@ def enable_lora(policy: VlaPolicy, lora_cfg: LoraConfig) -> VlaPolicy:
 
     if policy.has_adapter:
         raise ValueError("the policy already has an adapter; merge_lora(policy) first")
+    targets = lora_targets(policy.backbone, lora_cfg, policy.is_vlm)
+    layers = adapted_layers(policy.backbone, lora_cfg)
+    if layers is not None and policy.is_vlm:  # full names: peft applies layers_to_transform to suffix matches only
+        targets = [n for n in targets if (m := re.search(r"\.layers\.(\d+)\.", f".{n}")) and int(m[1]) in layers]
+        if not targets:
+            from recoverfly.errors import ConfigError
+
+            raise ConfigError("policy.lora.layers: no adapted linear layer of this VLM's language model sits in a "
+                              "numbered `layers.N` block; leave it unset (every layer)")
     peft_cfg = PeftLoraConfig(
         r=lora_cfg.r, lora_alpha=lora_cfg.alpha, lora_dropout=lora_cfg.dropout,
-        target_modules=lora_targets(policy.backbone, lora_cfg, policy.is_vlm), bias="none", init_lora_weights=True,
-        layers_to_transform=adapted_layers(policy.backbone, lora_cfg),
+        target_modules=targets, bias="none", init_lora_weights=True, layers_to_transform=layers,
     )
     policy.peft_model = get_peft_model(policy.backbone, peft_cfg)  # injects layers into policy.backbone in place
     policy.lora_cfg = lora_cfg

@@ -10,6 +10,7 @@ from ppo_fixtures import TINY, lora_policy, sampled_buffer, train_loop
 from recoverfly.config import load_config
 from recoverfly.errors import ConfigError
 from recoverfly.policy import prefix_cache
+from recoverfly.policy.model import build_policy, enable_lora
 from recoverfly.policy.prefix_cache import first_trained_layer
 from recoverfly.rl import log_keys as K
 from recoverfly.rl.ppo import ppo_update
@@ -99,3 +100,20 @@ def test_the_keys_leave_published_hashes_as_they_were():
     lora_bc = {"bc.train": "lora"}
     assert pretrain_hash(load_config("default", {**lora_bc, "policy.lora.layers": 1})) != \
         pretrain_hash(load_config("default", {**lora_bc, "policy.lora.layers": None}))
+
+
+@pytest.mark.parametrize("vlm", ["llava", "idefics3"])
+def test_a_vlm_gets_its_adapter_on_its_language_models_last_layer(tmp_path, monkeypatch, vlm):
+    import vlm_fixtures
+
+    text_config = vlm_fixtures._text_config
+    monkeypatch.setattr(vlm_fixtures, "_text_config", lambda tok: text_config(tok).__class__(
+        **{**text_config(tok).to_dict(), "num_hidden_layers": 2}))
+    path = vlm_fixtures.make_tiny_vlms(tmp_path)[vlm]
+    cfg = load_config("default", {**TINY, "policy.backbone.path": str(path), "policy.lora.layers": 1})
+    policy = build_policy(cfg, ["Fly forward and find the target."], seed=0)
+    enable_lora(policy, cfg.policy.lora)
+    assert policy.backbone.config.get_text_config().num_hidden_layers == 2
+    adapted = {n for n, _ in policy.decoder().named_parameters() if "lora_" in n}
+    assert adapted and {n.split("layers.")[1].split(".")[0] for n in adapted} == {"1"}
+    assert sum("lora_" in n for n, _ in policy.named_parameters()) == len(adapted)  # none in the vision tower
