@@ -310,7 +310,8 @@ def lora_targets(model: nn.Module, lora_cfg: LoraConfig, vlm: bool) -> list[str]
     Names of the language model's linear layers; `all-linear` is all of them. When the
     default (Llama) names match none, peft's defaults for the architecture are used (GPT-2:
     c_attn); other names that match none are a one-line ConfigError. A causal LM gets the
-    names themselves; a VLM the full names of its language model's layers (never its tower's)."""
+    names themselves; a VLM the full names of its language model's layers (never its tower's), in
+    the blocks of `policy.lora.layers` only."""
     from peft.utils.constants import TRANSFORMERS_MODELS_TO_LORA_TARGET_MODULES_MAPPING as PEFT_DEFAULTS
 
     from recoverfly.errors import ConfigError
@@ -336,7 +337,16 @@ def lora_targets(model: nn.Module, lora_cfg: LoraConfig, vlm: bool) -> list[str]
             return list(lora_cfg.target_modules)
     if not vlm:
         return names
-    return [n for n, leaf in layers.items() if leaf in names]
+    full = [n for n, leaf in layers.items() if leaf in names]
+    adapted = adapted_layers(model, lora_cfg)
+    if adapted is None:
+        return full
+    # full names match directly, and peft applies layers_to_transform to suffix matches only
+    full = [n for n in full if (m := re.search(r"\.layers\.(\d+)\.", f".{n}")) and int(m[1]) in adapted]
+    if not full:
+        raise ConfigError("policy.lora.layers: no adapted linear layer of this VLM's language model sits in a "
+                          "numbered `layers.N` block; leave it unset (every layer)")
+    return full
 
 
 def adapted_layers(model: nn.Module, lora_cfg: LoraConfig) -> list[int] | None:
@@ -359,18 +369,10 @@ def enable_lora(policy: VlaPolicy, lora_cfg: LoraConfig) -> VlaPolicy:
 
     if policy.has_adapter:
         raise ValueError("the policy already has an adapter; merge_lora(policy) first")
-    targets = lora_targets(policy.backbone, lora_cfg, policy.is_vlm)
-    layers = adapted_layers(policy.backbone, lora_cfg)
-    if layers is not None and policy.is_vlm:  # full names: peft applies layers_to_transform to suffix matches only
-        targets = [n for n in targets if (m := re.search(r"\.layers\.(\d+)\.", f".{n}")) and int(m[1]) in layers]
-        if not targets:
-            from recoverfly.errors import ConfigError
-
-            raise ConfigError("policy.lora.layers: no adapted linear layer of this VLM's language model sits in a "
-                              "numbered `layers.N` block; leave it unset (every layer)")
     peft_cfg = PeftLoraConfig(
         r=lora_cfg.r, lora_alpha=lora_cfg.alpha, lora_dropout=lora_cfg.dropout,
-        target_modules=targets, bias="none", init_lora_weights=True, layers_to_transform=layers,
+        target_modules=lora_targets(policy.backbone, lora_cfg, policy.is_vlm), bias="none", init_lora_weights=True,
+        layers_to_transform=adapted_layers(policy.backbone, lora_cfg),
     )
     policy.peft_model = get_peft_model(policy.backbone, peft_cfg)  # injects layers into policy.backbone in place
     policy.lora_cfg = lora_cfg

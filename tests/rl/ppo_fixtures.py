@@ -69,3 +69,20 @@ def sampled_buffer(policy, n: int, seed: int = 0, chunk: int = 40, visual: bool 
 def train_loop(policy, cfg, out_dir, total_steps: int = 100) -> TrainLoop:
     return TrainLoop(policy, out_dir, split_params(policy), {"policy": cfg.ppo.policy_lr, "value": cfg.ppo.value_lr},
                      cfg.ppo.weight_decay, cfg.ppo.grad_clip, cfg.ppo.warmup_steps, total_steps, cfg.ppo.schedule_decay)
+
+
+def one_update(cfg, tmp_path, reference_wrapper=lambda ref: ref):
+    """One PPO update of `lora_policy(cfg)` over 48 steps it sampled: its metrics and weights."""
+    from recoverfly.rl.ppo import ppo_update
+    from recoverfly.rl.reference import Reference
+
+    policy = lora_policy(cfg)
+    buf = sampled_buffer(policy, 48, chunk=24, visual=True)
+    metrics = ppo_update(policy, buf, cfg, train_loop(policy, cfg, tmp_path), torch.Generator().manual_seed(3),
+                         reference_wrapper(Reference(policy, cfg)))
+    return metrics, {k: v.detach().clone() for k, v in policy.state_dict().items()}
+
+
+def adapted_layer_indices(module) -> set[str]:
+    """The decoder layer indices (as named) that hold LoRA weights."""
+    return {n.split("layers.")[1].split(".")[0] for n, _ in module.named_parameters() if "lora_" in n}

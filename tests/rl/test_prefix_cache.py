@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from ppo_fixtures import TINY, lora_policy, sampled_buffer, train_loop
+from ppo_fixtures import TINY, adapted_layer_indices, lora_policy, one_update
 
 from recoverfly.config import load_config
 from recoverfly.errors import ConfigError
@@ -13,8 +13,6 @@ from recoverfly.policy import prefix_cache
 from recoverfly.policy.model import build_policy, enable_lora
 from recoverfly.policy.prefix_cache import first_trained_layer
 from recoverfly.rl import log_keys as K
-from recoverfly.rl.ppo import ppo_update
-from recoverfly.rl.reference import Reference
 
 TWO_LAYERS = {**TINY, "policy.backbone.num_layers": 2, "policy.last_layer_rows": "read"}
 
@@ -27,21 +25,15 @@ def _cfg(**overrides):
 _policy = lora_policy  # a seeded policy whose adapter moves it away from its reference
 
 
-def _update(cfg, tmp_path):
-    policy = _policy(cfg)
-    buf = sampled_buffer(policy, 48, chunk=24, visual=True)
-    metrics = ppo_update(policy, buf, cfg, train_loop(policy, cfg, tmp_path), torch.Generator().manual_seed(3),
-                         Reference(policy, cfg))
-    return metrics, {k: v.detach().clone() for k, v in policy.state_dict().items()}
+_update = one_update
 
 
 def test_the_adapter_sits_on_the_last_layers_only():
     policy = _policy(_cfg(**{"policy.lora.layers": 1}))
-    adapted = {n.split(".layers.")[1].split(".")[0] for n, _ in policy.named_parameters() if "lora_" in n}
-    assert adapted == {"1"}
+    assert adapted_layer_indices(policy) == {"1"}
     assert first_trained_layer(policy) == 1
     everywhere = _policy(_cfg())
-    assert {n.split(".layers.")[1].split(".")[0] for n, _ in everywhere.named_parameters() if "lora_" in n} == {"0", "1"}
+    assert adapted_layer_indices(everywhere) == {"0", "1"}
     assert first_trained_layer(everywhere) is None  # the first layer trains: nothing frozen to compute once
     with pytest.raises(ConfigError, match="policy.lora.layers is 3, but the language model has 2 decoder layers"):
         _policy(_cfg(**{"policy.lora.layers": 3}))
@@ -114,6 +106,6 @@ def test_a_vlm_gets_its_adapter_on_its_language_models_last_layer(tmp_path, monk
     policy = build_policy(cfg, ["Fly forward and find the target."], seed=0)
     enable_lora(policy, cfg.policy.lora)
     assert policy.backbone.config.get_text_config().num_hidden_layers == 2
-    adapted = {n for n, _ in policy.decoder().named_parameters() if "lora_" in n}
-    assert adapted and {n.split("layers.")[1].split(".")[0] for n in adapted} == {"1"}
-    assert sum("lora_" in n for n, _ in policy.named_parameters()) == len(adapted)  # none in the vision tower
+    assert adapted_layer_indices(policy.decoder()) == {"1"}
+    in_decoder = sum("lora_" in n for n, _ in policy.decoder().named_parameters())
+    assert in_decoder and sum("lora_" in n for n, _ in policy.named_parameters()) == in_decoder  # none in the tower

@@ -5,19 +5,13 @@ from __future__ import annotations
 
 import pytest
 import torch
-from ppo_fixtures import lora_policy, sampled_buffer, tiny_cfg, train_loop
+from ppo_fixtures import lora_policy, one_update, sampled_buffer, tiny_cfg
 
 from recoverfly.rl import log_keys as K
-from recoverfly.rl.ppo import ppo_update
 from recoverfly.rl.reference import Reference
 
 
-def _update(cfg, tmp_path, reference_wrapper=lambda ref: ref):
-    policy = lora_policy(cfg)
-    buf = sampled_buffer(policy, 48, chunk=24, visual=True)
-    metrics = ppo_update(policy, buf, cfg, train_loop(policy, cfg, tmp_path), torch.Generator().manual_seed(3),
-                         reference_wrapper(Reference(policy, cfg)))
-    return metrics, {k: v.detach().clone() for k, v in policy.state_dict().items()}
+_update = one_update
 
 
 def test_the_visual_cache_is_bit_identical(tmp_path):
