@@ -92,6 +92,8 @@ def prefix_embeddings(policy: VlaPolicy, inputs: PolicyInputs,
                       visual: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """[visual][padded prompt] embeddings and their attention mask; `visual`: the inputs' visual
     tokens computed before (by `policy.visual_tokens`), else they are computed here."""
+    if visual is None and inputs.pixels is None:
+        raise ValueError("policy inputs without pixels need their visual tokens")
     vis = visual if visual is not None else policy.visual_tokens(inputs.pixels)
     txt = policy.embed_tokens(inputs.input_ids)
     ones = torch.ones(vis.shape[:2], dtype=inputs.attention_mask.dtype, device=vis.device)

@@ -21,7 +21,8 @@ from recoverfly.policy.tokenizer import ACTION_SUFFIX
 
 @dataclass
 class PolicyInputs:
-    pixels: torch.Tensor  # float32[B, 2, 3, H, W] in [0, 1]; view 0 front, view 1 down
+    pixels: torch.Tensor | None  # float32[B, 2, 3, H, W] in [0, 1]; view 0 front, view 1 down; None where
+    # the visual tokens come from elsewhere (a rollout's, `RolloutBuffer.policy_inputs(pixels=False)`)
     input_ids: torch.LongTensor  # [B, L], left-padded
     attention_mask: torch.LongTensor  # [B, L]
     pad_id: int = 0
@@ -30,13 +31,15 @@ class PolicyInputs:
         return self.input_ids.shape[0]
 
     def to(self, device: torch.device | str) -> "PolicyInputs":
-        return PolicyInputs(self.pixels.to(device), self.input_ids.to(device), self.attention_mask.to(device), self.pad_id)
+        pixels = None if self.pixels is None else self.pixels.to(device)
+        return PolicyInputs(pixels, self.input_ids.to(device), self.attention_mask.to(device), self.pad_id)
 
     def select(self, index: torch.Tensor | Sequence[int] | slice) -> "PolicyInputs":
         """Rows `index`, with common left padding trimmed."""
         if not isinstance(index, slice):
             index = torch.as_tensor(index, dtype=torch.long, device=self.input_ids.device)
-        return PolicyInputs(self.pixels[index], self.input_ids[index], self.attention_mask[index], self.pad_id).trimmed()
+        pixels = None if self.pixels is None else self.pixels[index]
+        return PolicyInputs(pixels, self.input_ids[index], self.attention_mask[index], self.pad_id).trimmed()
 
     def trimmed(self) -> "PolicyInputs":
         """Drop the leading columns that are padding in every row."""
@@ -55,8 +58,11 @@ class PolicyInputs:
         def left_pad(x: torch.Tensor, value: int) -> torch.Tensor:
             return torch.nn.functional.pad(x, (length - x.shape[1], 0), value=value)
 
+        with_pixels = [p.pixels is not None for p in parts]
+        if any(with_pixels) and not all(with_pixels):
+            raise ValueError("PolicyInputs.cat: batches with pixels and batches without")
         return PolicyInputs(
-            torch.cat([p.pixels for p in parts]),
+            torch.cat([p.pixels for p in parts]) if all(with_pixels) else None,
             torch.cat([left_pad(p.input_ids, pad_id) for p in parts]),
             torch.cat([left_pad(p.attention_mask, 0) for p in parts]),
             pad_id,

@@ -144,9 +144,12 @@ class RolloutBuffer:
     def optimizer_steps(self, passes: int, global_batch: int) -> int:
         return passes * math.ceil(self.size / global_batch)
 
-    def policy_inputs(self, policy, index: torch.Tensor):
+    def policy_inputs(self, policy, index: torch.Tensor, pixels: bool = True):
         """The policy inputs of rows `index`, as `build_inputs` would give for their
-        observations (the same ids, padding and pixels); prompts are tokenised once."""
+        observations (the same ids, padding and pixels); prompts are tokenised once.
+        `pixels=False`: none, for an update that reads the rows' kept visual tokens (the pixels
+        of 32 rows cost 0.7 ms to build: ~1% of a `default` update, more where every
+        micro-batch builds its inputs; issue 12)."""
         from recoverfly.policy.inputs import PolicyInputs, pad_prompts
 
         if self._prompt_ids is None:
@@ -154,6 +157,9 @@ class RolloutBuffer:
             self._prompt_ids = (ids, attn, policy.tokenizer.pad_token_id)
         ids, attn, pad = self._prompt_ids
         # [B, 2, 3, H, W] contiguous, as build_inputs stacks them (the layout can change kernels)
-        pixels = torch.stack([self.front_rgb[index], self.down_rgb[index]], 1).permute(0, 1, 4, 2, 3).contiguous()
-        inputs = PolicyInputs(pixels.float().div_(255.0), ids[index], attn[index], pad).trimmed()
+        images = None
+        if pixels:
+            images = torch.stack([self.front_rgb[index], self.down_rgb[index]], 1).permute(0, 1, 4, 2, 3).contiguous()
+            images = images.float().div_(255.0)
+        inputs = PolicyInputs(images, ids[index], attn[index], pad).trimmed()
         return inputs.to(policy.device)

@@ -99,19 +99,25 @@ def ppo_update(
     frozen = split_params(policy)["policy"] if value_only else ()
     cached_visual = buffer.visual if p.visual_cache and policy.vision_frozen else None
 
+    # pixels only where something encodes the images: no cache, or a full fine-tune's frozen reference
+    pixels = cached_visual is None or (reference is not None and reference.encodes_images)
+
     def visual(idx_cpu):
         return None if cached_visual is None else cached_visual[idx_cpu].to(dev)
 
+    def inputs_of(rows):
+        return buffer.policy_inputs(policy, rows, pixels=pixels)
+
     first = first_trained_layer(policy) if p.prefix_cache and n else None
     prefixes = None if first is None else PrefixCache(
-        policy, first, ((buffer.policy_inputs(policy, rows), tokens[rows.to(dev)], visual(rows))
+        policy, first, ((inputs_of(rows), tokens[rows.to(dev)], visual(rows))
                         for rows in torch.arange(n).split(micro_batch)), policy.num_visual_tokens)
 
     def forward_inputs(idx_cpu):
         """A micro-batch's (inputs, visual tokens, prefix): the prefix alone when it is cached."""
         if prefixes is not None:
             return None, None, prefixes.rows(idx_cpu.to(dev))
-        return buffer.policy_inputs(policy, idx_cpu), visual(idx_cpu), None
+        return inputs_of(idx_cpu), visual(idx_cpu), None
 
     def reference_batch(idx_cpu):
         inputs, vis, prefix = forward_inputs(idx_cpu)

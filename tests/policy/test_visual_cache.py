@@ -30,3 +30,23 @@ def test_visual_tokens_are_kept_only_while_the_vision_encoder_is_frozen(cfg, pol
     cached = evaluate_actions(policy, sub, out.tokens[order], out.mask[order], visual=out.visual[order])
     for a, b in zip((fresh.logprobs, fresh.values, fresh.log_dists), (cached.logprobs, cached.values, cached.log_dists)):
         assert torch.equal(a, b)
+
+
+def test_inputs_without_pixels_need_their_visual_tokens(cfg, policy, obs):
+    import pytest
+
+    from recoverfly.policy.inputs import PolicyInputs
+
+    enable_lora(policy, cfg.policy.lora)
+    inputs = build_inputs(policy, obs)
+    out = act(policy, inputs, generator=torch.Generator().manual_seed(0))
+    bare = PolicyInputs(None, inputs.input_ids, inputs.attention_mask, inputs.pad_id)
+    assert bare.to("cpu").pixels is None and bare.select([1, 0]).pixels is None
+    with_pixels = evaluate_actions(policy, inputs, out.tokens, out.mask, visual=out.visual)
+    without = evaluate_actions(policy, bare, out.tokens, out.mask, visual=out.visual)
+    assert torch.equal(with_pixels.log_dists, without.log_dists) and torch.equal(with_pixels.values, without.values)
+    with pytest.raises(ValueError, match="without pixels need their visual tokens"):
+        evaluate_actions(policy, bare, out.tokens, out.mask)
+    with pytest.raises(ValueError, match="with pixels and batches without"):
+        PolicyInputs.cat([inputs, bare])
+    assert PolicyInputs.cat([bare, bare]).pixels is None

@@ -22,6 +22,25 @@ def test_the_visual_cache_is_bit_identical(tmp_path):
     assert w1.keys() == w2.keys() and all(torch.equal(w1[k], w2[k]) for k in w1)
 
 
+def test_the_update_builds_no_pixels_while_the_visual_tokens_are_kept(tmp_path, monkeypatch):
+    from recoverfly.rl.buffer import RolloutBuffer
+
+    built = []
+    inputs_of = RolloutBuffer.policy_inputs
+
+    def spy(self, policy, index, pixels=True):
+        built.append(pixels)
+        return inputs_of(self, policy, index, pixels)
+
+    monkeypatch.setattr(RolloutBuffer, "policy_inputs", spy)
+    kw = dict(update_epochs=2, rollout_batch=48, global_batch=16, micro_batch=8)
+    _update(tiny_cfg(visual_cache=True, **kw), tmp_path)
+    assert built and not any(built)
+    built.clear()
+    _update(tiny_cfg(visual_cache=False, **kw), tmp_path)
+    assert built and all(built)
+
+
 @pytest.mark.parametrize("mode, passes", [("rollout", 3), ("micro_batch", 3)])
 def test_the_reference_runs_once_per_rollout(tmp_path, mode, passes):
     rows = []
@@ -29,6 +48,9 @@ def test_the_reference_runs_once_per_rollout(tmp_path, mode, passes):
     class Counting:  # counts the rows the reference is run on, one batch at a time or many
         def __init__(self, ref):
             self.ref = ref
+
+        def __getattr__(self, name):
+            return getattr(self.ref, name)
 
         def __call__(self, inputs, tokens, mask, visual=None, prefix=None):
             rows.append(len(inputs))
