@@ -43,7 +43,7 @@ def test_version_and_python_m():
 @pytest.mark.parametrize("command, choices", [
     (["evaluate"], ["seen|unseen-map", "expert|random|fixed|DIR", "default|earlier_semantics|paper", "tiny|PATH]"]),
     (["train"], ["[1|2]"]),
-    (["study"], ["ablations|ppo|sampling|val_lora_layers|val_select|val_sweep"]),
+    (["study"], ["ablations|ppo|sampling|val_lora_layers|val_passes|val_select|val_sweep"]),
     (["report"], ["main|ablations|sampling|replay|ppo|sweep|all"]),
 ])
 def test_help_lists_the_choices(command, choices):
