@@ -7,6 +7,7 @@ that every rank applies the same updates to its copy of the failure pool.
 
 from __future__ import annotations
 
+import atexit
 import os
 from dataclasses import dataclass
 
@@ -76,4 +77,14 @@ def init_distributed(device: str) -> DistContext:
         torch.cuda.set_device(torch.device(device))
     if not dist.is_initialized():
         dist.init_process_group(backend=process_group_backend(device))
+        atexit.register(leave_process_group)
     return DistContext(rank=dist.get_rank(), world_size=dist.get_world_size(), device=device)
+
+
+def leave_process_group() -> None:
+    """Destroy the process group at exit, while the interpreter is still whole. A rank that leaves
+    it to the interpreter's teardown can abort there ("terminate called without an active
+    exception": gloo's threads still hold tensors, pytorch/pytorch#179291), which failed a
+    2-rank CI run once after it had trained. A no-op once the group is gone."""
+    if dist.is_initialized():
+        dist.destroy_process_group()

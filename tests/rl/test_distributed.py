@@ -53,3 +53,50 @@ def test_gradients_are_averaged_in_one_call_per_dtype_with_the_per_tensor_values
         assert out[rank]["equal"]  # the per-tensor all-reduce's values, bit for bit
         assert sorted(out[rank]["calls"]) == [3, 15 + 7 + 8 + 1]  # one flat buffer per dtype
     assert out[0]["grads"] == out[1]["grads"]  # both ranks hold the average
+
+
+def _joins(rank: int, init_file: str, out: dict) -> None:
+    import atexit
+    import os
+
+    from recoverfly.rl import distributed
+
+    registered = []
+    atexit.register = registered.append  # this spawned process only: see what init_distributed registers
+    os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank))
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=2)
+    ctx = distributed.init_distributed("cpu")  # joins the group already made: registers nothing
+    out[rank] = {"world": ctx.world_size, "registered_when_joined": len(registered)}
+    distributed.leave_process_group()
+    out[rank] = {**out[rank], "left": not dist.is_initialized()}
+    distributed.leave_process_group()  # again: a no-op
+
+
+def _inits(rank: int, port: int, out: dict) -> None:
+    import atexit
+    import os
+
+    from recoverfly.rl import distributed
+
+    registered = []
+    atexit.register = registered.append
+    os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    distributed.init_distributed("cpu")
+    out[rank] = registered == [distributed.leave_process_group]
+    registered[0]()
+    out[rank] = out[rank] and not dist.is_initialized()
+
+
+def test_a_rank_destroys_the_group_it_made_at_exit(tmp_path):
+    import socket
+
+    out = mp.Manager().dict()
+    mp.spawn(_joins, args=(str(tmp_path / "rendezvous"), out), nprocs=2, join=True)
+    assert all(out[r] == {"world": 2, "registered_when_joined": 0, "left": True} for r in (0, 1))
+    with socket.socket() as sock:  # a free port for the env:// rendezvous torchrun would give
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    made = mp.Manager().dict()
+    mp.spawn(_inits, args=(port, made), nprocs=2, join=True)
+    assert made[0] and made[1]
