@@ -84,7 +84,7 @@ def init_distributed(device: str) -> DistContext:
 def leave_process_group() -> None:
     """Destroy the process group at exit, while the interpreter is still whole. A rank that leaves
     it to the interpreter's teardown can abort there ("terminate called without an active
-    exception": gloo's threads still hold tensors, pytorch/pytorch#179291), which failed a
-    2-rank CI run once after it had trained. A no-op once the group is gone."""
+    exception": gloo's threads still hold tensors, pytorch/pytorch#179291); a 2-rank CI run
+    once ended that way, with no Python error. A no-op once the group is gone."""
     if dist.is_initialized():
         dist.destroy_process_group()
