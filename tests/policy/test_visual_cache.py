@@ -3,10 +3,11 @@ is frozen, and the value alone from a prefill. Both are bit-identical to the ful
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from recoverfly.policy.decode import act, evaluate_actions, state_values
-from recoverfly.policy.inputs import build_inputs
+from recoverfly.policy.inputs import PolicyInputs, build_inputs
 from recoverfly.policy.model import enable_lora
 
 
@@ -33,10 +34,6 @@ def test_visual_tokens_are_kept_only_while_the_vision_encoder_is_frozen(cfg, pol
 
 
 def test_inputs_without_pixels_need_their_visual_tokens(cfg, policy, obs):
-    import pytest
-
-    from recoverfly.policy.inputs import PolicyInputs
-
     enable_lora(policy, cfg.policy.lora)
     inputs = build_inputs(policy, obs)
     out = act(policy, inputs, generator=torch.Generator().manual_seed(0))
