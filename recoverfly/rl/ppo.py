@@ -99,8 +99,9 @@ def ppo_update(
     frozen = split_params(policy)["policy"] if value_only else ()
     cached_visual = buffer.visual if p.visual_cache and policy.vision_frozen else None
 
-    # pixels only where something encodes the images: no cache, or a full fine-tune's frozen reference
-    pixels = cached_visual is None or (reference is not None and reference.encodes_images)
+    # pixels only where the images are encoded: with the visual tokens kept the vision path is
+    # frozen, so the reference is the same model with its adapter off and reads them too
+    pixels = cached_visual is None
 
     def visual(idx_cpu):
         return None if cached_visual is None else cached_visual[idx_cpu].to(dev)

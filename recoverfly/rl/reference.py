@@ -34,11 +34,6 @@ class Reference:
             for p in self.model.parameters():
                 p.requires_grad_(False)
 
-    @property
-    def encodes_images(self) -> bool:
-        """Whether it reads the pixels: a full fine-tune's frozen copy encodes the images itself."""
-        return not self.shared
-
     def _mode(self) -> contextlib.AbstractContextManager:
         return self.model.reference_mode() if self.shared else contextlib.nullcontext()
 

@@ -49,9 +49,6 @@ def test_the_reference_runs_once_per_rollout(tmp_path, mode, passes):
         def __init__(self, ref):
             self.ref = ref
 
-        def __getattr__(self, name):
-            return getattr(self.ref, name)
-
         def __call__(self, inputs, tokens, mask, visual=None, prefix=None):
             rows.append(len(inputs))
             return self.ref(inputs, tokens, mask, visual=visual, prefix=prefix)
